@@ -1,0 +1,42 @@
+"""trajrep: trajectory reproduction and tracking for nonholonomic systems.
+
+The Jacobian pseudo-inverse θ-flow of the endogenous configuration space
+approach, in JAX. One entry point, :func:`solve`, returning a
+:class:`Solution` pytree.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from . import paper as paper
+from . import systems as systems
+from ._base import AbstractSolver as AbstractSolver
+from ._control import AbstractControl as AbstractControl
+from ._control import FourierControl as FourierControl
+from ._control import LegendreControl as LegendreControl
+from ._control import SampledControl as SampledControl
+from ._flow import ThetaFlow as ThetaFlow
+from ._grid import TimeGrid as TimeGrid
+from ._integrate import RK4 as RK4
+from ._integrate import AbstractIntegrator as AbstractIntegrator
+from ._integrate import ClassicalRK4 as ClassicalRK4
+from ._integrate import DiffraxIntegrator as DiffraxIntegrator
+from ._jacobian import Linearisation as Linearisation
+from ._jacobian import alpha as alpha
+from ._jacobian import apply_jacobian as apply_jacobian
+from ._jacobian import linearise as linearise
+from ._jacobian import paper_pseudo_inverse as paper_pseudo_inverse
+from ._jacobian import pseudo_inverse as pseudo_inverse
+from ._problem import Problem as Problem
+from ._solution import Solution as Solution
+from ._solution import Status as Status
+from ._solve import solve as solve
+from ._system import ControlAffineSystem as ControlAffineSystem
+from ._system import FunctionSystem as FunctionSystem
+from ._task import AbstractTaskMap as AbstractTaskMap
+from ._task import ScalarTaskMap as ScalarTaskMap
+from ._task import VectorTaskMap as VectorTaskMap
+
+try:
+    __version__ = version("trajrep")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0"

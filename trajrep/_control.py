@@ -1,0 +1,153 @@
+"""Control representations: a finite vector ``p`` plus its L2 Gram (mass) matrix.
+
+Every representation maps its parameters ``p`` (an array whose last axis is
+the control dimension m) to control values at the stage times of an RK4 step
+on the grid (nodes and midpoints), and to ``u(t)`` at any ``t``. With the
+mass matrix ``M`` of the L2 inner product, ``<u_a, u_b> = p_a . M p_b``, the
+L2 representer of the derivative ``g = de_T/dp`` is ``alpha = M^{-1} g``
+(ALGORITHM.md, "Discretisation").
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._grid import TimeGrid
+
+
+class AbstractControl(eqx.Module):
+    """Base class of control representations (parametric or non-parametric)."""
+
+    @abc.abstractmethod
+    def num_params(self, grid: TimeGrid) -> int:
+        """Length of the first axis of ``p`` (samples or basis functions)."""
+
+    @abc.abstractmethod
+    def stage_values(self, p: Array, grid: TimeGrid) -> tuple[Array, Array]:
+        """Control at the grid nodes ``(N+1, m)`` and at the midpoints ``(N, m)``."""
+
+    @abc.abstractmethod
+    def evaluate(self, p: Array, t: Float[Array, ""], grid: TimeGrid) -> Array:
+        """``u(t)``, shape ``(m,)``, for any ``t`` in ``[0, T]``."""
+
+    @abc.abstractmethod
+    def mass_diagonal(self, grid: TimeGrid) -> Float[Array, " P"]:
+        """Diagonal of the L2 mass matrix (one entry per row of ``p``)."""
+
+    @abc.abstractmethod
+    def project(self, fn: Callable, grid: TimeGrid, control_dim: int) -> Array:
+        """Parameters that represent the function ``t -> u(t)``."""
+
+    def jump_times(self, grid: TimeGrid) -> Array | None:
+        """Times where ``u`` has kinks (an adaptive integrator must step to them)."""
+        return None
+
+    def mass_solve(self, g: Array, grid: TimeGrid) -> Array:
+        """``M^{-1} g`` for ``g`` shaped like ``p``."""
+        return g / self.mass_diagonal(grid)[:, None]
+
+    def inner(self, a: Array, b: Array, grid: TimeGrid) -> Float[Array, ""]:
+        """The L2 inner product ``<u_a, u_b> = a . M b``."""
+        return jnp.sum(self.mass_diagonal(grid)[:, None] * a * b)
+
+
+class SampledControl(AbstractControl):
+    """Non-parametric control: ``N + 1`` samples on the grid, linear in between.
+
+    ``p`` has shape ``(N + 1, m)``. The mass matrix is the lumped (trapezoid)
+    one, ``diag(h/2, h, ..., h, h/2)``, so ``alpha`` at node k is
+    ``g_k / w_k``.
+    """
+
+    def num_params(self, grid):
+        return grid.num_steps + 1
+
+    def stage_values(self, p, grid):
+        return p, 0.5 * (p[:-1] + p[1:])
+
+    def evaluate(self, p, t, grid):
+        return jax.vmap(lambda col: jnp.interp(t, grid.ts, col), in_axes=1)(p)
+
+    def mass_diagonal(self, grid):
+        return grid.trapezoid_weights
+
+    def project(self, fn, grid, control_dim):
+        return jnp.reshape(jax.vmap(fn)(grid.ts), (grid.num_steps + 1, control_dim))
+
+    def jump_times(self, grid):
+        return grid.ts[1:-1]
+
+
+class _BasisControl(AbstractControl):
+    """Parametric control ``u(t) = sum_j p_j phi_j(t)`` in an L2-orthogonal basis."""
+
+    @abc.abstractmethod
+    def basis(self, t: Array, horizon) -> Array:
+        """``phi_j(t)``, shape ``(..., P)``."""
+
+    def stage_values(self, p, grid):
+        return self.basis(grid.ts, grid.horizon) @ p, self.basis(grid.midpoints, grid.horizon) @ p
+
+    def evaluate(self, p, t, grid):
+        return self.basis(t, grid.horizon) @ p
+
+    def project(self, fn, grid, control_dim):
+        # L2 projection by Gauss-Legendre quadrature, exact for the basis itself.
+        x, w = np.polynomial.legendre.leggauss(4 * self.num_params(grid) + 16)
+        t = 0.5 * (jnp.asarray(x) + 1.0) * grid.horizon
+        w = 0.5 * jnp.asarray(w) * grid.horizon
+        values = jnp.reshape(jax.vmap(fn)(t), (t.shape[0], control_dim))
+        phi = self.basis(t, grid.horizon)
+        return (phi * w[:, None]).T @ values / self.mass_diagonal(grid)[:, None]
+
+
+class LegendreControl(_BasisControl):
+    """Shifted Legendre polynomials ``P_j(2t/T - 1)``, ``j = 0..degree``.
+
+    Gram matrix ``diag(T / (2j + 1))``.
+    """
+
+    degree: int = eqx.field(static=True, default=8)
+
+    def num_params(self, grid):
+        return self.degree + 1
+
+    def basis(self, t, horizon):
+        x = 2.0 * jnp.asarray(t) / horizon - 1.0
+        cols = [jnp.ones_like(x), x]
+        for j in range(1, self.degree):
+            cols.append(((2 * j + 1) * x * cols[j] - j * cols[j - 1]) / (j + 1))
+        return jnp.stack(cols[: self.degree + 1], axis=-1)
+
+    def mass_diagonal(self, grid):
+        j = jnp.arange(self.degree + 1)
+        return grid.horizon / (2.0 * j + 1.0)
+
+
+class FourierControl(_BasisControl):
+    """Truncated Fourier series ``1, cos(2 pi k t/T), sin(2 pi k t/T)``, ``k = 1..K``.
+
+    Gram matrix ``diag(T, T/2, ..., T/2)``.
+    """
+
+    harmonics: int = eqx.field(static=True, default=4)
+
+    def num_params(self, grid):
+        return 2 * self.harmonics + 1
+
+    def basis(self, t, horizon):
+        t = jnp.asarray(t)
+        k = jnp.arange(1, self.harmonics + 1)
+        phase = 2.0 * jnp.pi * t[..., None] * k / horizon
+        return jnp.concatenate([jnp.ones_like(t)[..., None], jnp.cos(phase), jnp.sin(phase)], -1)
+
+    def mass_diagonal(self, grid):
+        half = jnp.full((2 * self.harmonics,), 0.5) * grid.horizon
+        return jnp.concatenate([jnp.ones((1,)) * grid.horizon, half])

@@ -1,0 +1,244 @@
+"""The paper's θ-flow (13): ``dp/dθ = -γ J#(p) e_T(p)``, as a diffrax ODE.
+
+Along the flow ``de_T/dθ = J dp/dθ = -γ e_T`` exactly (the decay law (11)),
+because ``J`` is the exact derivative of the discrete error and ``J#`` an
+exact right inverse in the control's own L2 geometry; only the θ
+integrator's error remains.
+
+Why the stop rules. The flow is not benign near its end:
+
+* On a tracking problem (non-admissible ``y_d``) the error saturates at
+  ``e* > 0`` while ``||alpha|| -> 0``; the undamped flow speed
+  ``γ e / ||alpha||`` blows up in finite θ. We use the singularity-robust
+  inverse ``alpha (Gamma + eps^2 I)^{-1}``, which realises the decay rate
+  ``γ rho`` with ``rho = 1^T Gamma (Gamma + eps^2)^{-1} e / 1^T e`` in
+  ``(0, 1]``; when ``rho < saturation`` the error has stopped falling at the
+  commanded rate and the solve ends as ``SATURATED``. ``eps^2`` is
+  ``damping`` times the mean eigenvalue of ``Gamma`` at θ = 0, so the rule
+  reads "the gradient has fallen by a factor ``sqrt(damping)``".
+* On a reproduction problem the flow turns stiff as ``e -> 0`` (it is a
+  rescaled gradient flow whose stiffness grows like the condition number of
+  the Gauss-Newton matrix). An explicit adaptive solver (Tsit5) follows the
+  exponential stretch with few steps; the stop at the target error
+  ``target_atol + target_rtol e_T(0)`` ends it before stiffness dominates.
+  An implicit θ solver would need the dense Jacobian of the flow field
+  (dim p squared), which costs more than the steps it saves.
+* Non-finite values, or an error grown past ``divergence * e_T(0)``, end the
+  solve as ``DIVERGED``; the step budget ends it as ``MAX_STEPS``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from ._base import AbstractSolver
+from ._integrate import RK4, AbstractIntegrator
+from ._jacobian import Linearisation, linearise, pseudo_inverse
+from ._problem import Problem
+from ._solution import Solution, Status
+
+
+def _stages(solver) -> int:
+    """Vector-field evaluations per attempted step (FSAL counted once)."""
+    tableau = getattr(solver, "tableau", None)
+    if tableau is None:
+        return 1
+    n = len(tableau.c) + 1
+    return n - 1 if tableau.fsal else n
+
+
+class ThetaFlow(AbstractSolver):
+    """The Jacobian pseudo-inverse θ-flow (13), the paper's algorithm.
+
+    The four computation classes of the paper (Sec. 4) are: explicit Euler
+    with a fixed ``dtheta`` (``theta_solver=diffrax.Euler()``) or an adaptive
+    higher-order solver (default ``diffrax.Tsit5()``, like MATLAB's ode45),
+    each on a parametric or non-parametric control (the problem's ``control``).
+
+    Attributes:
+        gamma: decay rate ``γ > 0`` of the error along θ, eq. (11).
+        theta_solver: the diffrax solver over θ.
+        dtheta: fixed Δθ; ``None`` means adaptive (a ``PIDController``).
+        rtol, atol: tolerances of the adaptive θ integrator.
+        dtheta_min: with an adaptive θ integrator, the solve ends as
+            saturated when the step ``Δθ`` must fall below ``dtheta_min / γ``,
+            i.e. when one step can lower ``e_T`` by less than a fraction
+            ``dtheta_min`` (the flow has turned stiff). ``None`` disables it.
+        damping: ``eps^2`` relative to the mean eigenvalue of ``Gamma(u_0)``.
+        saturation: the ``rho`` below which the solve ends as saturated.
+        law_tolerance: the solve also ends as saturated when
+            ``log(e_T / (e_T(0) exp(-γθ))) > law_tolerance``: the error no
+            longer follows the decay law (11).
+        target_rtol, target_atol: the solve ends as converged when
+            ``sum(e_T) <= target_atol + target_rtol * sum(e_T(0))``.
+        theta_max: the θ horizon; ``None`` means ``2 ln(1/target_rtol) / γ``.
+        divergence: ``sum(e_T) > divergence * sum(e_T(0))`` counts as diverged.
+        max_steps: the θ-step budget (also the history length).
+        integrator: the rollout/adjoint kind (default :class:`RK4`).
+    """
+
+    gamma: float | Array = 1.0
+    theta_solver: diffrax.AbstractSolver = diffrax.Tsit5()
+    dtheta: float | None = None
+    rtol: float = 1e-6
+    atol: float = 1e-9
+    dtheta_min: float | None = 0.01
+    damping: float | Array = 1e-6
+    saturation: float = 0.5
+    law_tolerance: float = 0.5
+    target_rtol: float = 1e-10
+    target_atol: float = 0.0
+    theta_max: float | None = None
+    divergence: float = 1e3
+    max_steps: int = eqx.field(static=True, default=2048)
+    integrator: AbstractIntegrator = RK4()
+
+    def _eps2_per_error(self, lin0: Linearisation):
+        # eps^2 = damping * kappa_0 * sum(e_T), kappa_0 = mean eig(Gamma_0) / sum(e_T(0)):
+        # scale-free, and it stays in proportion on a zero-residual problem
+        # (where ||alpha||^2 ~ e_T) but dominates as ||alpha|| -> 0 at e* > 0.
+        s = lin0.gram.shape[0]
+        return self.damping * jnp.trace(lin0.gram) / (s * jnp.sum(lin0.errors))
+
+    def realised_rate(self, lin: Linearisation, eps2) -> Array:
+        """``rho``: the fraction of ``γ`` that the damped flow realises at ``lin``."""
+        s = lin.gram.shape[0]
+        e = lin.errors
+        fall = lin.gram @ jnp.linalg.solve(lin.gram + eps2 * jnp.eye(s, dtype=e.dtype), e)
+        return jnp.sum(fall) / jnp.sum(e)
+
+    def run(self, problem: Problem, p0: Array) -> Solution:
+        integ = self.integrator
+        shape = p0.shape
+        lin0 = linearise(problem, integ, p0)
+        e0 = jnp.sum(lin0.errors)
+        c_eps = self._eps2_per_error(lin0)
+        target = self.target_atol + self.target_rtol * e0
+        gamma = jnp.asarray(self.gamma, dtype=p0.dtype)
+
+        def field(theta, x, args):
+            lin = linearise(problem, integ, x.reshape(shape))
+            eps2 = c_eps * jnp.sum(lin.errors)
+            return -gamma * pseudo_inverse(lin, lin.errors, eps2).ravel()
+
+        def verdict(theta, x):
+            lin = linearise(problem, integ, x.reshape(shape))
+            e = jnp.sum(lin.errors)
+            rho = self.realised_rate(lin, c_eps * e)
+            bad = ~jnp.isfinite(e) | ~jnp.isfinite(rho) | (e > self.divergence * e0)
+            bad = bad | ~jnp.all(jnp.isfinite(lin.alpha))
+            # How far e_T lags behind the decay law (11), e_T(0) exp(-γθ), in log units.
+            lag = jnp.log(e / e0) + gamma * theta
+            saturated = (rho < self.saturation) | (lag > self.law_tolerance)
+            return lin, e, saturated, bad
+
+        def stop(theta, x, args, **kwargs):
+            _, e, saturated, bad = verdict(theta, x)
+            return bad | (e <= target) | saturated
+
+        def save(theta, x, args):
+            return integ.errors(problem, x.reshape(shape))[0]
+
+        if self.theta_max is None:
+            theta_max = 2.0 * math.log(1.0 / self.target_rtol) / gamma
+        else:
+            theta_max = self.theta_max
+        if self.dtheta is None:
+            # dtmin without force_dtmin ends the solve (dt_min_reached) once the
+            # flow has turned so stiff that a step lowers e_T by < γ dtheta_min.
+            controller = diffrax.PIDController(
+                rtol=self.rtol,
+                atol=self.atol,
+                dtmin=self.dtheta_min / gamma if self.dtheta_min else None,
+                force_dtmin=False,
+            )
+            dt0 = 0.05 / gamma
+        else:
+            controller, dt0 = diffrax.ConstantStepSize(), self.dtheta
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field),
+            self.theta_solver,
+            t0=0.0,
+            t1=theta_max,
+            dt0=dt0,
+            y0=p0.ravel(),
+            saveat=diffrax.SaveAt(
+                subs=[
+                    diffrax.SubSaveAt(t0=True, steps=True, fn=save),
+                    diffrax.SubSaveAt(t1=True),
+                ]
+            ),
+            stepsize_controller=controller,
+            event=diffrax.Event(stop),
+            max_steps=self.max_steps,
+            throw=False,
+        )
+        theta_hist, theta_end = sol.ts
+        error_hist, x_end = sol.ys
+        p = x_end[0].reshape(shape)
+        lin, e, saturated, bad = verdict(theta_end[0], p)
+        status = jnp.where(
+            bad,
+            Status.DIVERGED,
+            jnp.where(
+                e <= target,
+                Status.CONVERGED,
+                jnp.where(
+                    saturated,
+                    Status.SATURATED,
+                    jnp.where(
+                        sol.result == diffrax.RESULTS.max_steps_reached,
+                        Status.MAX_STEPS,
+                        jnp.where(
+                            sol.result == diffrax.RESULTS.successful,
+                            Status.THETA_MAX,
+                            jnp.where(
+                                sol.result == diffrax.RESULTS.dt_min_reached,
+                                Status.SATURATED,
+                                Status.DIVERGED,
+                            ),
+                        ),
+                    ),
+                ),
+            ),
+        ).astype(jnp.int32)
+        stats = sol.stats
+        accepted = stats["num_accepted_steps"]
+        rejected = stats["num_rejected_steps"]
+        evals = _stages(self.theta_solver) * stats["num_steps"] + accepted + 2
+        return build_solution(
+            problem,
+            p,
+            lin,
+            theta=theta_hist,
+            error_history=error_hist,
+            error_initial=lin0.errors,
+            theta_final=theta_end[0],
+            status=status,
+            num_steps=accepted,
+            num_rejected=rejected,
+            num_evaluations=evals,
+        )
+
+
+def build_solution(problem: Problem, p: Array, lin: Linearisation, **fields) -> Solution:
+    """Assemble a :class:`Solution` from the final control and its linearisation."""
+    grid = problem.grid
+    outputs = jax.vmap(problem.system.output)(lin.states)
+    desired = jax.vmap(problem.task.desired)(grid.ts)
+    return Solution(
+        control=p,
+        controls=problem.control_values(p),
+        ts=grid.ts,
+        states=lin.states,
+        outputs=outputs,
+        desired=desired,
+        error_final=lin.errors,
+        **fields,
+    )

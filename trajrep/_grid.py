@@ -1,0 +1,41 @@
+"""The time grid on [0, T] that every discretised quantity lives on."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+class TimeGrid(eqx.Module):
+    """Uniform grid ``t_k = k T / N``, ``k = 0..N``, on the motion horizon ``[0, T]``.
+
+    The state is integrated on this grid, the task-map integrals (6) are
+    trapezoid sums over it, and a sampled control keeps one value per node.
+
+    Attributes:
+        horizon: the motion horizon ``T > 0``.
+        num_steps: the number of intervals ``N >= 2`` (so ``N + 1`` nodes).
+    """
+
+    horizon: float | Float[Array, ""]
+    num_steps: int = eqx.field(static=True)
+
+    @property
+    def step(self) -> Float[Array, ""]:
+        return jnp.asarray(self.horizon) / self.num_steps
+
+    @property
+    def ts(self) -> Float[Array, " N+1"]:
+        return jnp.linspace(0.0, 1.0, self.num_steps + 1) * self.horizon
+
+    @property
+    def midpoints(self) -> Float[Array, " N"]:
+        ts = self.ts
+        return 0.5 * (ts[:-1] + ts[1:])
+
+    @property
+    def trapezoid_weights(self) -> Float[Array, " N+1"]:
+        """Weights of the composite trapezoid rule: ``h/2, h, ..., h, h/2``."""
+        w = jnp.full((self.num_steps + 1,), 1.0) * self.step
+        return w.at[0].multiply(0.5).at[-1].multiply(0.5)

@@ -1,0 +1,213 @@
+"""State rollout and the exact derivative of the discrete error, two kinds.
+
+An integrator turns control parameters ``p`` into the states on the grid and
+the errors ``e_T`` (trapezoid sums of the task integrand, (6)), and gives the
+Jacobian ``J = de_T/dp`` (shape ``(s, *p.shape)``) of that *discrete* error.
+
+* :class:`RK4` (default): classical RK4 on the sample grid by ``lax.scan``,
+  with a structured discrete adjoint: per-step Jacobians by a vmapped
+  ``jax.jacfwd``, then one small reverse linear scan (the discrete costate
+  recursion ``lambda_k = dl_k/dq_k + F_k^T lambda_{k+1}``, the counterpart of
+  ``lambda' = -A^T lambda - C^T W (y - y_d)``). It is the exact derivative of
+  the discrete error, like ``jax.vjp`` through the scan, and several times
+  cheaper.
+* :class:`DiffraxIntegrator`: any diffrax solver, fixed-step on the grid or
+  adaptive; the Jacobian comes from ``jax.vjp`` through ``diffrax.diffeqsolve``.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import ClassVar, Literal
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from ._problem import Problem
+
+
+class AbstractIntegrator(eqx.Module):
+    """Rollout of (1) on the grid and the Jacobian of the discrete error."""
+
+    @abc.abstractmethod
+    def rollout(self, problem: Problem, p: Array) -> Array:
+        """States at the grid nodes, shape ``(N + 1, n)``."""
+
+    def errors(self, problem: Problem, p: Array) -> tuple[Array, Array]:
+        """``(e_T, states)``: the task-map errors ``(s,)`` and the states."""
+        states = self.rollout(problem, p)
+        ys = jax.vmap(problem.system.output)(states)
+        g = problem.grid
+        return problem.task.errors(g.ts, g.trapezoid_weights, ys), states
+
+    def errors_and_jacobian(self, problem: Problem, p: Array) -> tuple[Array, Array, Array]:
+        """``(e_T, J, states)`` with ``J = de_T/dp`` of shape ``(s, *p.shape)``.
+
+        The default is reverse mode, ``jax.vjp`` through :meth:`rollout`, with
+        one cotangent per component of ``e_T``.
+        """
+        e, pullback, states = jax.vjp(lambda p_: self.errors(problem, p_), p, has_aux=True)
+        (J,) = jax.vmap(pullback)(jnp.eye(e.shape[0], dtype=e.dtype))
+        return e, J, states
+
+
+def _stage_controls(problem: Problem, p: Array) -> Array:
+    """Per-step control triples ``(u_k, u_{k+1/2}, u_{k+1})``, shape ``(N, 3, m)``."""
+    nodes, mids = problem.control.stage_values(p, problem.grid)
+    return jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
+
+
+def _rk4_step(system, h, q, a):
+    u0, um, u1 = a[0], a[1], a[2]
+    k1 = system.vector_field(q, u0)
+    k2 = system.vector_field(q + 0.5 * h * k1, um)
+    k3 = system.vector_field(q + 0.5 * h * k2, um)
+    k4 = system.vector_field(q + h * k3, u1)
+    return q + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+class RK4(AbstractIntegrator):
+    """Classical RK4 on the sample grid (``lax.scan``), exact discrete adjoint.
+
+    Attributes:
+        adjoint: how ``J`` is computed. ``"structured"`` (default, fastest):
+            per-step Jacobians by vmapped ``jax.jacfwd`` and a reverse linear
+            scan. ``"autodiff"``: ``jax.vjp`` through the scan.
+            ``"checkpoint"``: the same with ``jax.checkpoint`` on the step.
+            All three give the same numbers up to rounding.
+    """
+
+    adjoint: Literal["structured", "autodiff", "checkpoint"] = eqx.field(
+        static=True, default="structured"
+    )
+    jacobian: Literal["auto", "fwd", "rev"] = eqx.field(static=True, default="auto")
+
+    def _step(self, problem):
+        step = jax.tree_util.Partial(_rk4_step, problem.system, problem.grid.step)
+        return jax.checkpoint(step) if self.adjoint == "checkpoint" else step
+
+    def rollout(self, problem, p):
+        step = self._step(problem)
+
+        def body(q, a):
+            q_next = step(q, a)
+            return q_next, q_next
+
+        _, qs = jax.lax.scan(body, problem.q0, _stage_controls(problem, p))
+        return jnp.concatenate([problem.q0[None], qs], axis=0)
+
+    def errors_and_jacobian(self, problem, p):
+        if self.adjoint != "structured":
+            return super().errors_and_jacobian(problem, p)
+        system, task, grid = problem.system, problem.task, problem.grid
+        (nodes, mids), pullback = jax.vjp(lambda p_: problem.control.stage_values(p_, grid), p)
+        a = jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
+        states = self.rollout(problem, p)
+        step = jax.tree_util.Partial(_rk4_step, system, grid.step)
+        # dq_{k+1}/dq_k (N, n, n) and dq_{k+1}/da_k (N, n, 3, m), all steps at
+        # once: forward mode needs n + 3m tangents, reverse mode n cotangents.
+        n, m = system.state_dim, system.control_dim
+        mode = self.jacobian if self.jacobian != "auto" else ("rev" if 3 * m > n else "fwd")
+        jac = jax.jacrev if mode == "rev" else jax.jacfwd
+        Fq, Fa = jax.vmap(jac(step, argnums=(0, 1)))(states[:-1], a)
+
+        def errors_of_states(qs):
+            ys = jax.vmap(system.output)(qs)
+            return task.errors(grid.ts, grid.trapezoid_weights, ys)
+
+        e, cost_pullback = jax.vjp(errors_of_states, states)
+        (Lq,) = jax.vmap(cost_pullback)(jnp.eye(e.shape[0], dtype=e.dtype))  # (s, N+1, n)
+        Lq = jnp.swapaxes(Lq, 0, 1)  # (N+1, s, n)
+
+        # Discrete costate, rows are components of e: lam_k = Lq_k + lam_{k+1} Fq_k.
+        def back(lam_next, x):
+            L_k, F_k = x
+            return L_k + lam_next @ F_k, lam_next
+
+        _, lam_next = jax.lax.scan(back, Lq[-1], (Lq[:-1], Fq), reverse=True)
+        ga = jnp.einsum("ksn,knbm->ksbm", lam_next, Fa)  # (N, s, 3, m)
+        s = e.shape[0]
+        g_nodes = jnp.zeros((grid.num_steps + 1, s, nodes.shape[-1]), e.dtype)
+        g_nodes = g_nodes.at[:-1].add(ga[:, :, 0]).at[1:].add(ga[:, :, 2])
+        g_mids = ga[:, :, 1]
+        (J,) = jax.vmap(lambda gn, gm: pullback((gn, gm)), in_axes=(1, 1))(g_nodes, g_mids)
+        return e, J, states
+
+
+_rk4_tableau = diffrax.ButcherTableau(
+    c=np.array([0.5, 0.5, 1.0]),
+    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+    b_error=np.zeros(4),
+    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+)
+
+
+class ClassicalRK4(diffrax.AbstractERK):
+    """The classical 4-stage RK4 as a diffrax solver (fixed steps only).
+
+    Used with ``StepTo`` on the sample grid it performs the same arithmetic
+    as :class:`RK4`, which makes the two integrator kinds comparable.
+    """
+
+    tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
+    interpolation_cls: ClassVar = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        del terms
+        return 4
+
+
+class DiffraxIntegrator(AbstractIntegrator):
+    """Rollout by ``diffrax.diffeqsolve``; ``J`` by ``jax.vjp`` through it.
+
+    With ``rtol=None`` (default) the solver steps exactly on the sample grid
+    (``StepTo``). With ``rtol``/``atol`` it is adaptive (``PIDController``),
+    and the kinks of a sampled control are declared as jump times
+    (``ClipStepSizeController(..., jump_ts=...)``): without them the adaptive
+    solver steps across kinks and the gradient comes out wrong.
+
+    Attributes:
+        solver: any diffrax solver (default :class:`ClassicalRK4`).
+        rtol, atol: tolerances of the adaptive controller, or ``None``.
+        max_steps: the step budget of one rollout.
+        substeps: fixed steps per grid interval when ``rtol`` is ``None``.
+    """
+
+    solver: diffrax.AbstractSolver = ClassicalRK4()
+    rtol: float | None = eqx.field(static=True, default=None)
+    atol: float | None = eqx.field(static=True, default=None)
+    max_steps: int = eqx.field(static=True, default=65536)
+    substeps: int = eqx.field(static=True, default=1)
+
+    def rollout(self, problem, p):
+        system, control, grid = problem.system, problem.control, problem.grid
+
+        def field(t, q, args):
+            return system.vector_field(q, control.evaluate(p, t, grid))
+
+        if self.rtol is None:
+            fine = jnp.linspace(0.0, 1.0, grid.num_steps * self.substeps + 1) * grid.horizon
+            controller, dt0 = diffrax.StepTo(ts=fine), None
+        else:
+            pid = diffrax.PIDController(rtol=self.rtol, atol=self.atol or self.rtol)
+            jumps = control.jump_times(grid)
+            controller = (
+                pid if jumps is None else diffrax.ClipStepSizeController(pid, jump_ts=jumps)
+            )
+            dt0 = grid.step
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field),
+            self.solver,
+            t0=0.0,
+            t1=grid.horizon,
+            dt0=dt0,
+            y0=problem.q0,
+            saveat=diffrax.SaveAt(ts=grid.ts),
+            stepsize_controller=controller,
+            max_steps=self.max_steps,
+        )
+        return sol.ys

@@ -1,0 +1,1 @@
+"""Solvers of the tracking problem besides the paper's θ-flow."""

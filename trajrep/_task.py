@@ -1,0 +1,66 @@
+"""Task maps: the scalar K1 (6) and the vector K2 of the paper."""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+class AbstractTaskMap(eqx.Module):
+    """A task map ``K(u) = int_0^T F(t, y(t)) dt`` (paper, (7)), with ``F`` in ``R^s``.
+
+    Attributes:
+        desired: ``t -> y_d(t)`` written in ``jax.numpy`` (a function or a
+            callable ``eqx.Module`` whose array fields can be differentiated).
+        weights: the diagonal of ``W(t)``: an array ``(r,)`` (or a scalar), or
+            a function ``t -> (r,)``. Entries must be positive.
+    """
+
+    desired: Callable[[Array], Array]
+    weights: Array | float | Callable[[Array], Array] = 1.0
+
+    def weight(self, t: Float[Array, ""], r: int) -> Float[Array, " r"]:
+        w = self.weights(t) if callable(self.weights) else self.weights
+        return jnp.broadcast_to(jnp.asarray(w, dtype=jnp.result_type(float)), (r,))
+
+    def residual(self, t, y) -> Float[Array, " r"]:
+        return y - self.desired(t)
+
+    @abc.abstractmethod
+    def num_components(self, output_dim: int) -> int:
+        """``s``: 1 for K1, ``r`` for K2."""
+
+    @abc.abstractmethod
+    def integrand(self, t: Float[Array, ""], y: Float[Array, " r"]) -> Float[Array, " s"]:
+        """``F(t, y)`` of (7)."""
+
+    def errors(self, ts: Array, weights: Array, ys: Array) -> Float[Array, " s"]:
+        """``e_T`` by the quadrature ``sum_k weights_k F(t_k, y_k)``."""
+        return jnp.einsum("k,ks->s", weights, jax.vmap(self.integrand)(ts, ys))
+
+
+class ScalarTaskMap(AbstractTaskMap):
+    """K1 (6): ``e_T = 1/2 int (y - y_d)^T W (y - y_d) dt``, one component."""
+
+    def num_components(self, output_dim):
+        return 1
+
+    def integrand(self, t, y):
+        r = self.residual(t, y)
+        return 0.5 * jnp.sum(self.weight(t, r.shape[0]) * r**2, keepdims=True)
+
+
+class VectorTaskMap(AbstractTaskMap):
+    """K2: ``e_T,i = 1/2 int w_i (y_i - y_d,i)^2 dt``, one component per output."""
+
+    def num_components(self, output_dim):
+        return output_dim
+
+    def integrand(self, t, y):
+        r = self.residual(t, y)
+        return 0.5 * self.weight(t, r.shape[0]) * r**2

@@ -1,0 +1,28 @@
+from typing import ClassVar
+
+import jax.numpy as jnp
+
+from .._system import ControlAffineSystem
+
+
+class Unicycle(ControlAffineSystem):
+    """Kinematics of the unicycle (paper, Sec. 4.2).
+
+    ``q = (x, y, heading)``; ``u = (longitudinal velocity [m/s], angular
+    velocity [rad/s])``; ``q' = (u1 cos q3, u1 sin q3, u2)``; the output is the
+    whole state, ``y = q``.
+    """
+
+    state_dim: ClassVar[int] = 3
+    control_dim: ClassVar[int] = 2
+
+    def drift(self, q):
+        return jnp.zeros_like(q)
+
+    def control_matrix(self, q):
+        c, s = jnp.cos(q[2]), jnp.sin(q[2])
+        zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+        return jnp.stack([jnp.stack([c, zero]), jnp.stack([s, zero]), jnp.stack([zero, one])])
+
+    def output(self, q):
+        return q
