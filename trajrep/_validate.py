@@ -51,7 +51,7 @@ def check_problem_inputs(system, horizon, num_steps, problem=None) -> TimeGrid:
     yd = jax.eval_shape(problem.task.desired, jax.ShapeDtypeStruct((), jnp.result_type(float)))
     if yd.shape != (r,):
         raise ValueError(
-            f"the desired output y_d(t) must have shape ({r},) (the system's output); got {yd.shape}"
+            f"the desired output y_d(t) must have shape ({r},), the system's output; got {yd.shape}"
         )
     w = problem.task.weights
     if not callable(w) and _is_concrete(w):
