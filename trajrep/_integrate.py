@@ -175,6 +175,8 @@ class DiffraxIntegrator(AbstractIntegrator):
         rtol, atol: tolerances of the adaptive controller, or ``None``.
         max_steps: the step budget of one rollout.
         substeps: fixed steps per grid interval when ``rtol`` is ``None``.
+        declare_kinks: pass the control's kinks as jump times (adaptive only).
+            Turning it off exists to demonstrate why it is on.
     """
 
     solver: diffrax.AbstractSolver = ClassicalRK4()
@@ -182,6 +184,7 @@ class DiffraxIntegrator(AbstractIntegrator):
     atol: float | None = eqx.field(static=True, default=None)
     max_steps: int = eqx.field(static=True, default=65536)
     substeps: int = eqx.field(static=True, default=1)
+    declare_kinks: bool = eqx.field(static=True, default=True)
 
     def rollout(self, problem, p):
         system, control, grid = problem.system, problem.control, problem.grid
@@ -194,7 +197,7 @@ class DiffraxIntegrator(AbstractIntegrator):
             controller, dt0 = diffrax.StepTo(ts=fine), None
         else:
             pid = diffrax.PIDController(rtol=self.rtol, atol=self.atol or self.rtol)
-            jumps = control.jump_times(grid)
+            jumps = control.jump_times(grid) if self.declare_kinks else None
             controller = (
                 pid if jumps is None else diffrax.ClipStepSizeController(pid, jump_ts=jumps)
             )
