@@ -127,20 +127,24 @@ class ThetaFlow(AbstractSolver):
             eps2 = c_eps * jnp.sum(lin.errors)
             return -gamma * pseudo_inverse(lin, lin.errors, eps2).ravel()
 
+        def lagging(theta, e):
+            # How far e_T lags behind the decay law (11), e_T(0) exp(-γθ), in log units.
+            return jnp.log(e / e0) + gamma * theta > self.law_tolerance
+
         def verdict(theta, x):
             lin = linearise(problem, integ, x.reshape(shape))
             e = jnp.sum(lin.errors)
             rho = self.realised_rate(lin, c_eps * e)
             bad = ~jnp.isfinite(e) | ~jnp.isfinite(rho) | (e > self.divergence * e0)
             bad = bad | ~jnp.all(jnp.isfinite(lin.alpha))
-            # How far e_T lags behind the decay law (11), e_T(0) exp(-γθ), in log units.
-            lag = jnp.log(e / e0) + gamma * theta
-            saturated = (rho < self.saturation) | (lag > self.law_tolerance)
+            saturated = (rho < self.saturation) | lagging(theta, e)
             return lin, e, saturated, bad
 
         def stop(theta, x, args, **kwargs):
-            _, e, saturated, bad = verdict(theta, x)
-            return bad | (e <= target) | saturated
+            # Only a rollout per accepted step: a falling rho shows up as a lag.
+            e = jnp.sum(integ.errors(problem, x.reshape(shape))[0])
+            bad = ~jnp.isfinite(e) | (e > self.divergence * e0)
+            return bad | (e <= target) | lagging(theta, e)
 
         def save(theta, x, args):
             return integ.errors(problem, x.reshape(shape))[0]
@@ -211,7 +215,7 @@ class ThetaFlow(AbstractSolver):
         stats = sol.stats
         accepted = stats["num_accepted_steps"]
         rejected = stats["num_rejected_steps"]
-        evals = _stages(self.theta_solver) * stats["num_steps"] + accepted + 2
+        evals = _stages(self.theta_solver) * stats["num_steps"] + 2
         return build_solution(
             problem,
             p,
@@ -240,5 +244,6 @@ def build_solution(problem: Problem, p: Array, lin: Linearisation, **fields) -> 
         outputs=outputs,
         desired=desired,
         error_final=lin.errors,
+        tracking_error_final=lin.errors - problem.task.penalty(p, problem.control, grid),
         **fields,
     )

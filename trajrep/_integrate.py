@@ -38,7 +38,13 @@ class AbstractIntegrator(eqx.Module):
         """States at the grid nodes, shape ``(N + 1, n)``."""
 
     def errors(self, problem: Problem, p: Array) -> tuple[Array, Array]:
-        """``(e_T, states)``: the task-map errors ``(s,)`` and the states."""
+        """``(e_T, states)``: the task-map errors ``(s,)`` (control penalty
+        included, if the task map has one) and the states."""
+        e, states = self.tracking_errors(problem, p)
+        return e + problem.task.penalty(p, problem.control, problem.grid), states
+
+    def tracking_errors(self, problem: Problem, p: Array) -> tuple[Array, Array]:
+        """``(e_T, states)`` without the control penalty: the tracking part alone."""
         states = self.rollout(problem, p)
         ys = jax.vmap(problem.system.output)(states)
         g = problem.grid
@@ -135,7 +141,8 @@ class RK4(AbstractIntegrator):
         g_nodes = g_nodes.at[:-1].add(ga[:, :, 0]).at[1:].add(ga[:, :, 2])
         g_mids = ga[:, :, 1]
         (J,) = jax.vmap(lambda gn, gm: pullback((gn, gm)), in_axes=(1, 1))(g_nodes, g_mids)
-        return e, J, states
+        pen, g_pen = jax.value_and_grad(task.penalty)(p, problem.control, grid)
+        return e + pen, J + g_pen[None], states
 
 
 _rk4_tableau = diffrax.ButcherTableau(

@@ -52,7 +52,9 @@ class Solution(eqx.Module):
         states: the state trajectory ``q(t_k)`` under the final control.
         outputs: the output ``y(t_k)``.
         desired: the desired output ``y_d(t_k)``.
-        error_initial, error_final: ``e_T`` at θ = 0 and at the end, ``(s,)``.
+        error_initial, error_final: ``e_T`` at θ = 0 and at the end, ``(s,)``
+            (with the task map's control penalty, if it has one).
+        tracking_error_final: the tracking part of ``error_final`` alone.
         theta_final: θ where the solve ended.
         status: a :class:`Status` code (int32).
         num_steps: accepted θ-steps; num_rejected: rejected ones.
@@ -69,6 +71,7 @@ class Solution(eqx.Module):
     desired: Array
     error_initial: Array
     error_final: Array
+    tracking_error_final: Array
     theta_final: Array
     status: Int[Array, ""]
     num_steps: Int[Array, ""]

@@ -19,10 +19,16 @@ class AbstractTaskMap(eqx.Module):
             callable ``eqx.Module`` whose array fields can be differentiated).
         weights: the diagonal of ``W(t)``: an array ``(r,)`` (or a scalar), or
             a function ``t -> (r,)``. Entries must be positive.
+        control_penalty: ``rho``: adds ``(rho/2) ||u||^2`` (L2 norm of the
+            control representation) to K1, which makes tracking well posed.
+        rate_penalty: ``rho'``: adds ``(rho'/2) ||u'||^2``, with ``u'`` the
+            difference quotient of the control at the grid nodes.
     """
 
     desired: Callable[[Array], Array]
     weights: Array | float | Callable[[Array], Array] = 1.0
+    control_penalty: float | Array = 0.0
+    rate_penalty: float | Array = 0.0
 
     def weight(self, t: Float[Array, ""], r: int) -> Float[Array, " r"]:
         w = self.weights(t) if callable(self.weights) else self.weights
@@ -38,6 +44,13 @@ class AbstractTaskMap(eqx.Module):
     @abc.abstractmethod
     def integrand(self, t: Float[Array, ""], y: Float[Array, " r"]) -> Float[Array, " s"]:
         """``F(t, y)`` of (7)."""
+
+    def penalty(self, p: Array, control, grid) -> Float[Array, ""]:
+        """The control penalty ``(rho/2)||u||^2 + (rho'/2)||u'||^2`` (0 by default)."""
+        value = 0.5 * self.control_penalty * control.inner(p, p, grid)
+        nodes = control.stage_values(p, grid)[0]
+        rate = jnp.sum(jnp.diff(nodes, axis=0) ** 2) / grid.step
+        return value + 0.5 * self.rate_penalty * rate
 
     def errors(self, ts: Array, weights: Array, ys: Array) -> Float[Array, " s"]:
         """``e_T`` by the quadrature ``sum_k weights_k F(t_k, y_k)``."""
