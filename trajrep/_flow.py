@@ -187,6 +187,10 @@ class ThetaFlow(AbstractSolver):
         error_hist, x_end = sol.ys
         p = x_end[0].reshape(shape)
         lin, e, saturated, bad = verdict(theta_end[0], p)
+        # At dt_min: stiff (the smallest step is fine) or blowing up (it is not)?
+        probe = p.ravel() + (self.dtheta_min or 0.0) / gamma * field(theta_end[0], p.ravel(), None)
+        e_probe = jnp.sum(integ.errors(problem, probe.reshape(shape))[0])
+        blows_up = ~jnp.isfinite(e_probe) | (e_probe > self.divergence * e0)
         status = jnp.where(
             bad,
             Status.DIVERGED,
@@ -203,7 +207,7 @@ class ThetaFlow(AbstractSolver):
                             sol.result == diffrax.RESULTS.successful,
                             Status.THETA_MAX,
                             jnp.where(
-                                sol.result == diffrax.RESULTS.dt_min_reached,
+                                (sol.result == diffrax.RESULTS.dt_min_reached) & ~blows_up,
                                 Status.SATURATED,
                                 Status.DIVERGED,
                             ),

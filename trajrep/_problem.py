@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -47,15 +48,19 @@ class Problem(eqx.Module):
         from ._validate import check_problem_inputs
 
         control = SampledControl() if control is None else control
-        grid = check_problem_inputs(system, horizon, num_steps)
+        grid = check_problem_inputs(system, horizon, num_steps, task=task, control=control)
         self.system = system
         self.task = task
         self.grid = grid
         self.control = control
-        self.q0 = jnp.asarray(q0, dtype=jnp.result_type(float))
+        self.q0 = _as_real_array("q0", q0)
         if callable(u0):
-            u0 = control.project(u0, grid, system.control_dim)
-        self.u0 = jnp.asarray(u0, dtype=jnp.result_type(float))
+            m = system.control_dim
+            out = jax.eval_shape(u0, jax.ShapeDtypeStruct((), jnp.result_type(float)))
+            if out.size != m:
+                raise ValueError(f"u0(t) must return shape ({m},) (control_dim m); got {out.shape}")
+            u0 = control.project(u0, grid, m)
+        self.u0 = _as_real_array("u0", u0)
         check_problem_inputs(system, horizon, num_steps, problem=self)
 
     @property
@@ -66,3 +71,10 @@ class Problem(eqx.Module):
     def control_values(self, p: Array) -> Array:
         """The control sampled at the grid nodes, ``(N + 1, m)``."""
         return self.control.stage_values(p, self.grid)[0]
+
+
+def _as_real_array(name: str, x) -> Array:
+    try:
+        return jnp.asarray(x, dtype=jnp.result_type(float))
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be an array of real numbers; got {x!r}") from err

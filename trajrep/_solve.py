@@ -9,7 +9,7 @@ from ._base import AbstractSolver
 from ._flow import ThetaFlow
 from ._problem import Problem
 from ._solution import Solution, Status
-from ._validate import check_initial_control
+from ._validate import check_initial_control, check_solver
 
 
 def solve(
@@ -39,6 +39,7 @@ def solve(
         raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
     if not isinstance(solver, AbstractSolver):
         raise TypeError(f"solver must be a trajrep solver; got {type(solver).__name__}")
+    check_solver(solver)
     p0 = problem.u0 if u0 is None else check_initial_control(problem, u0)
     return _solve(problem, solver, p0, throw)
 
