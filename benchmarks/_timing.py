@@ -1,0 +1,53 @@
+"""Wall-clock timing: compile apart, then median and spread over repeats."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+
+def _stats(samples: list[float]) -> dict:
+    q1, med, q3 = np.percentile(samples, [25, 50, 75])
+    return {"median_s": float(med), "iqr_s": float(q3 - q1), "repeats": len(samples)}
+
+
+def time_jax(fn: Callable, *args, repeats: int = 15, min_sample_s: float = 0.02) -> dict:
+    """Time ``jax.jit(fn)(*args)``: compile time, then the median over repeats.
+
+    Tracing, lowering and compilation are timed apart (``compile_s``). After two
+    warm-up calls each sample runs the compiled function ``inner`` times in a
+    row and records the mean, so that sub-millisecond calls are not lost in
+    timer noise; every call is waited for with ``jax.block_until_ready``.
+    """
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    for _ in range(2):
+        jax.block_until_ready(compiled(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    once = max(time.perf_counter() - t0, 1e-7)
+    inner = max(1, int(min_sample_s / once))
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            out = compiled(*args)
+        jax.block_until_ready(out)
+        samples.append((time.perf_counter() - t0) / inner)
+    return {**_stats(samples), "compile_s": compile_s, "inner": inner}
+
+
+def time_python(fn: Callable, *args, repeats: int = 5, warmup: int = 1) -> dict:
+    """Time a plain Python call (the SciPy baseline): median and IQR over repeats."""
+    for _ in range(warmup):
+        fn(*args)
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(*args)
+        samples.append(time.perf_counter() - t0)
+    return _stats(samples)
