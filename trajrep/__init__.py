@@ -17,6 +17,9 @@ from ._control import SampledControl as SampledControl
 from ._flow import ThetaFlow as ThetaFlow
 from ._grid import TimeGrid as TimeGrid
 from ._integrate import RK4 as RK4
+from ._io import load_metadata as load_metadata
+from ._io import load_solution as load_solution
+from ._io import save_solution as save_solution
 from ._integrate import AbstractIntegrator as AbstractIntegrator
 from ._integrate import ClassicalRK4 as ClassicalRK4
 from ._integrate import DiffraxIntegrator as DiffraxIntegrator
