@@ -219,5 +219,8 @@ class DiffraxIntegrator(AbstractIntegrator):
             saveat=diffrax.SaveAt(ts=grid.ts),
             stepsize_controller=controller,
             max_steps=self.max_steps,
+            throw=False,
         )
-        return sol.ys
+        # A failed rollout (step budget, dt underflow) must not pass for a good one.
+        failed = sol.result != diffrax.RESULTS.successful
+        return jnp.where(failed, jnp.nan, sol.ys)

@@ -96,6 +96,8 @@ def _check_types(system, task=None, control=None) -> None:
             "task must be a trajrep task map (ScalarTaskMap or VectorTaskMap); "
             f"got {type(task).__name__}"
         )
+    if task is not None:
+        _check_penalties(task)
     if control is not None and not isinstance(control, AbstractControl):
         raise TypeError(
             "control must be a trajrep control representation (SampledControl, "
@@ -287,3 +289,20 @@ def check_solver(solver) -> None:
             "integrator must be a trajrep integrator (trajrep.RK4 or trajrep.DiffraxIntegrator);"
             f" got {type(solver.integrator).__name__}"
         )
+
+
+def _check_penalties(task) -> None:
+    from ._task import VectorTaskMap
+
+    for name in ("control_penalty", "rate_penalty"):
+        value = getattr(task, name)
+        if not _is_concrete(value):
+            continue
+        v = np.asarray(value)
+        if v.shape != () or not np.isfinite(v) or v < 0:
+            raise ValueError(f"{name} must be a finite number >= 0; got {value!r}")
+        if v > 0 and isinstance(task, VectorTaskMap):
+            raise ValueError(
+                f"{name} applies to the scalar task map K1 (ScalarTaskMap); a VectorTaskMap "
+                f"would add it to every component. Got {name}={value!r} on a VectorTaskMap"
+            )

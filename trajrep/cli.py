@@ -25,8 +25,10 @@ from pathlib import Path
 from typing import Any
 
 import diffrax
+import equinox as eqx
 import jax
 import numpy as np
+import optax
 
 import trajrep
 
@@ -53,18 +55,22 @@ class Method:
         description: one line for ``--help``.
         control: builds the control representation (``None``: sampled, non-parametric).
         solver_options: ``gamma -> ThetaFlow`` keyword options (besides ``gamma``).
+        make_solver: for methods other than the θ-flow, ``simulation -> solver``.
     """
 
     name: str
-    paper_class: int
+    paper_class: int | None
     description: str
     control: Callable[[], trajrep.AbstractControl | None]
-    solver_options: Callable[[float], dict[str, Any]]
+    solver_options: Callable[[float], dict[str, Any]] | None = None
+    make_solver: Callable[[trajrep.paper.Simulation], trajrep.AbstractSolver] | None = None
 
     def simulation(self, k: int, samples: int) -> trajrep.paper.Simulation:
         return trajrep.paper.simulation(k, num_steps=samples, control=self.control())
 
     def solver(self, sim: trajrep.paper.Simulation) -> trajrep.AbstractSolver:
+        if self.make_solver is not None:
+            return self.make_solver(sim)
         return sim.solver(**self.solver_options(sim.gamma))
 
 
@@ -101,8 +107,36 @@ METHODS: dict[str, Method] = {
         _legendre,
         _euler,
     ),
+    "gauss-newton": Method(
+        "gauss-newton",
+        None,
+        "Gauss-Newton on the instantaneous map, matrix-free CG (K1 only)",
+        lambda: None,
+        make_solver=lambda sim: trajrep.GaussNewton(),
+    ),
+    "lm": Method(
+        "lm",
+        None,
+        "Levenberg-Marquardt on the instantaneous map (K1 only)",
+        lambda: None,
+        make_solver=lambda sim: trajrep.LevenbergMarquardt(),
+    ),
+    "lbfgs": Method(
+        "lbfgs",
+        None,
+        "optax L-BFGS on trajrep's gradient in the L2 geometry",
+        lambda: None,
+        make_solver=lambda sim: trajrep.OptaxMinimiser(max_steps=2000),
+    ),
+    "adam": Method(
+        "adam",
+        None,
+        "optax Adam on trajrep's gradient in the L2 geometry",
+        lambda: None,
+        make_solver=lambda sim: trajrep.OptaxMinimiser(optax.adam(1e-2), max_steps=2000),
+    ),
 }
-"""The ``--method`` registry; later methods register here."""
+"""The ``--method`` registry."""
 
 
 # --------------------------------------------------------------------------- records
@@ -144,6 +178,7 @@ def record(
     *,
     first_call_s: float,
     solve_s: float,
+    cert: trajrep.Certificate | None = None,
 ) -> dict[str, Any]:
     """The JSON record of one solve (the fields ``summary.json`` and ``solve --json`` share)."""
     theta, err = sol.history()
@@ -158,8 +193,13 @@ def record(
         "status": sol.status_name,
         "error_initial": _number(np.sum(sol.error_initial)),
         "error_initial_components": [_number(e) for e in np.asarray(sol.error_initial)],
-        "error_final": _number(np.sum(sol.error_final)),
-        "error_final_components": [_number(e) for e in np.asarray(sol.error_final)],
+        "objective": _number(np.sum(sol.error_final)),
+        "error_final": _number(np.sum(sol.tracking_error_final)),
+        "error_final_components": [_number(e) for e in np.asarray(sol.tracking_error_final)],
+        "error_certified": None if cert is None else _number(np.sum(cert.error_certified)),
+        "certified": None if cert is None else bool(cert.ok),
+        "max_control": _number(np.max(np.abs(np.asarray(sol.controls)))),
+        "rho": float(np.asarray(sim.problem.task.control_penalty)),
         "theta_final": _number(sol.theta_final),
         "steps": steps,
         "rejected": int(sol.num_rejected),
@@ -169,7 +209,9 @@ def record(
         "solve_s": solve_s,
         "solve_s_per_step": solve_s / steps if steps else None,
         "max_tracking_error": _number(tracking.max()),
-        "decay_rate": decay_rate(theta, total, float(sim.gamma)),
+        "decay_rate": (
+            decay_rate(theta, total, float(sim.gamma)) if method.make_solver is None else None
+        ),
         "gamma": float(sim.gamma),
         "samples": int(sim.problem.grid.num_steps),
     }
@@ -181,8 +223,17 @@ def run(
     samples: int,
     gamma: float | None = None,
     progress: Callable[[str], None] = lambda phase: None,
+    *,
+    rho: float = 0.0,
+    multistart: int = 1,
+    seed: int = 0,
 ) -> tuple[trajrep.paper.Simulation, trajrep.Solution, dict[str, Any]]:
     """Solve Simulation ``k`` twice (compile + solve, then solve) and time both.
+
+    With ``rho > 0`` the task map gets the control penalty ``(rho/2)||u||^2``;
+    with ``multistart > 1`` that many initial controls are solved as one batch
+    and the best is kept. The final control is certified by an accurate
+    re-integration (:func:`trajrep.certify`).
 
     Returns:
         ``(simulation, solution, record)``.
@@ -190,16 +241,30 @@ def run(
     sim = method.simulation(k, samples)
     if gamma is not None:
         sim = dataclasses.replace(sim, gamma=gamma)
+    if rho:
+        problem = eqx.tree_at(lambda p: p.task.control_penalty, sim.problem, float(rho))
+        sim = dataclasses.replace(sim, problem=problem)
     solver = method.solver(sim)
+
+    def once():
+        if multistart > 1:
+            best, _ = trajrep.multistart(sim.problem, solver, num_starts=multistart, seed=seed)
+            return jax.block_until_ready(best)
+        return jax.block_until_ready(trajrep.solve(sim.problem, solver))
+
     progress("compiling")
     t0 = time.perf_counter()
-    sol = jax.block_until_ready(trajrep.solve(sim.problem, solver))
+    sol = once()
     first = time.perf_counter() - t0
     progress("solving")
     t0 = time.perf_counter()
-    sol = jax.block_until_ready(trajrep.solve(sim.problem, solver))
+    sol = once()
     second = time.perf_counter() - t0
-    return sim, sol, record(sim, sol, method, first_call_s=first, solve_s=second)
+    progress("certifying")
+    cert = trajrep.certify(sim.problem, sol.control)
+    rec = record(sim, sol, method, first_call_s=first, solve_s=second, cert=cert)
+    rec["multistart"] = multistart
+    return sim, sol, rec
 
 
 def format_table(records: Sequence[dict[str, Any]]) -> str:
@@ -212,6 +277,7 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
         ("evals", "evaluations", "{}"),
         ("e_T(0)", "error_initial", "{:.3e}"),
         ("e_T final", "error_final", "{:.3e}"),
+        ("e_T certified", "error_certified", "{:.3e}"),
         ("θ final", "theta_final", "{:.3f}"),
         ("rate", "decay_rate", "{:.3f}"),
         ("max|y-y_d|", "max_tracking_error", "{:.3e}"),
@@ -273,6 +339,31 @@ def _gamma(text: str) -> float:
     if not (math.isfinite(g) and g > 0):
         raise argparse.ArgumentTypeError(f"γ must be a finite number > 0, got {text!r}")
     return g
+
+
+def _rho(text: str) -> float:
+    try:
+        r = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number ρ >= 0, got {text!r}") from None
+    if not (math.isfinite(r) and r >= 0):
+        raise argparse.ArgumentTypeError(f"ρ must be a finite number >= 0, got {text!r}")
+    return r
+
+
+def _positive_int(name: str, low: int = 1):
+    def parse(text: str) -> int:
+        try:
+            k = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{name} expects an integer >= {low}, got {text!r}"
+            ) from None
+        if k < low:
+            raise argparse.ArgumentTypeError(f"{name} must be >= {low}, got {k}")
+        return k
+
+    return parse
 
 
 def _method(text: str) -> Method:
@@ -346,6 +437,19 @@ def build_parser() -> argparse.ArgumentParser:
     sol.add_argument(
         "--gamma", type=_gamma, default=None, metavar="G", help="decay rate γ (default: paper's)"
     )
+    sol.add_argument(
+        "--rho", type=_rho, default=0.0, metavar="R", help="control penalty ρ ≥ 0 (default 0)"
+    )
+    sol.add_argument(
+        "--multistart",
+        type=_positive_int("--multistart"),
+        default=1,
+        metavar="K",
+        help="solve K initial controls (u0 and seeded perturbations) as a batch, keep the best",
+    )
+    sol.add_argument(
+        "--seed", type=_positive_int("--seed", 0), default=0, metavar="S", help="multistart seed"
+    )
     sol.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the record")
     return parser
 
@@ -406,14 +510,23 @@ def _reproduce(args) -> int:
 
 
 def _solve(args) -> int:
-    with _progress_bar(2, args.quiet) as bar:
+    with _progress_bar(3, args.quiet) as bar:
 
         def phase(name):
             bar.set_description(f"simulation {args.simulation}: {name}")
-            if name == "solving":
+            if name in ("solving", "certifying"):
                 bar.update()
 
-        _, _, rec = run(args.simulation, args.method, args.samples, args.gamma, progress=phase)
+        _, _, rec = run(
+            args.simulation,
+            args.method,
+            args.samples,
+            args.gamma,
+            progress=phase,
+            rho=args.rho,
+            multistart=args.multistart,
+            seed=args.seed,
+        )
         bar.update()
     print(format_table([rec]))
     if args.json is not None:

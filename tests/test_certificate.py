@@ -1,0 +1,41 @@
+"""The accuracy certificate flags grid-exploiting controls and passes smooth ones."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import trajrep
+from trajrep._certificate import certify
+
+jax.config.update("jax_enable_x64", True)
+
+
+def test_zigzag_control_is_flagged():
+    """±100 alternating from sample to sample: RK4's stage averages hide it, the truth doesn't."""
+    problem = trajrep.paper.simulation(3, 60).problem
+    sign = (-1.0) ** jnp.arange(problem.grid.num_steps + 1)
+    p = problem.u0 + 100.0 * sign[:, None]
+    cert = certify(problem, p)
+    assert not bool(cert.ok)
+    assert float(cert.relative_gap) > 0.1
+    np.testing.assert_allclose(
+        cert.error_solver, trajrep.RK4().tracking_errors(problem, p)[0], rtol=1e-12
+    )
+
+
+def test_smooth_flow_solution_is_certified():
+    sim = trajrep.paper.simulation(3, 60)
+    sol = trajrep.solve(sim.problem, sim.solver())
+    cert = jax.jit(lambda p: certify(sim.problem, p))(sol.control)
+    assert bool(cert.ok)
+    assert float(cert.relative_gap) < 1e-3
+    np.testing.assert_allclose(cert.error_solver, sol.tracking_error_final, rtol=1e-10)
+
+
+def test_certificate_tolerance_is_respected():
+    """The same smooth control fails a tolerance below its (tiny, nonzero) RK4 error."""
+    problem = trajrep.paper.simulation(2, 50).problem
+    cert = certify(problem, problem.u0, tolerance=0.0)
+    assert float(cert.relative_gap) > 0
+    assert not bool(cert.ok)
+    assert bool(certify(problem, problem.u0).ok)

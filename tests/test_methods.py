@@ -1,0 +1,132 @@
+"""Gauss-Newton / Levenberg-Marquardt and the optax minimisers on K1 with a control penalty."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import trajrep
+from trajrep._methods.first_order import OptaxMinimiser
+from trajrep._methods.gauss_newton import GaussNewton, LevenbergMarquardt, residuals
+
+jax.config.update("jax_enable_x64", True)
+
+
+def circle_k1(num_steps):
+    """Simulation 2 as a K1 problem: admissible circle, zero residual."""
+    return trajrep.Problem(
+        trajrep.systems.Unicycle(),
+        trajrep.ScalarTaskMap(trajrep.paper.Circle(5.0)),
+        q0=jnp.array([0.0, -1.0, 0.0]),
+        u0=lambda t: jnp.stack([t / 4, t / 4]),
+        horizon=5.0,
+        num_steps=num_steps,
+    )
+
+
+def penalised(problem, rho, rate=0.0):
+    problem = eqx.tree_at(lambda pr: pr.task.control_penalty, problem, rho)
+    return eqx.tree_at(lambda pr: pr.task.rate_penalty, problem, rate)
+
+
+def test_objective_is_the_integrators_error():
+    problem = penalised(circle_k1(30), 1e-2, 1e-3)
+    p = problem.u0 + 0.1
+    e = trajrep.RK4().errors(problem, p)[0]
+    np.testing.assert_allclose(GaussNewton().objective(problem, p), e[0], rtol=1e-13)
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.3])
+def test_one_step_is_the_dense_least_squares_solution(mu):
+    """(J^T J + H_P + mu M) delta = -g by CG equals the dense solve with jacfwd's Jacobian."""
+    problem = penalised(circle_k1(30), 1e-3, 1e-4)
+    p = problem.u0 + 0.2 * jnp.sin(problem.grid.ts)[:, None]
+    solver = GaussNewton(cg_max_iter=2000)
+    delta, pred, iters = jax.jit(lambda p_: solver.direction(problem, p_, mu, rtol=1e-15))(p)
+    R = residuals(problem, p).ravel()
+    J = jax.jacfwd(lambda p_: residuals(problem, p_))(p).reshape(R.size, p.size)
+    grid, control = problem.grid, problem.control
+    pen = lambda q: problem.task.penalty(q.reshape(p.shape), control, grid)  # noqa: E731
+    H = jax.hessian(pen)(p.ravel())
+    M = jnp.diag(jnp.repeat(control.mass_diagonal(grid), p.shape[1]))
+    g = J.T @ R + jax.grad(pen)(p.ravel())
+    dense = -jnp.linalg.solve(J.T @ J + H + mu * M, g)
+    assert int(iters) > 5
+    err = jnp.linalg.norm(delta.ravel() - dense) / jnp.linalg.norm(dense)
+    assert err < 1e-8
+    np.testing.assert_allclose(pred, -(g @ dense + 0.5 * dense @ (J.T @ J + H) @ dense), rtol=1e-8)
+
+
+@pytest.fixture(scope="module")
+def gn_circle():
+    return trajrep.solve(circle_k1(30), GaussNewton(max_steps=30, gtol=1e-15))
+
+
+def test_gauss_newton_converges_quadratically_on_sim2(gn_circle):
+    """Zero residual: e_{k+1} <= C e_k^2 once in the local regime, down to round-off."""
+    sol = gn_circle
+    assert sol.status == trajrep.Status.CONVERGED
+    _, err = sol.history()
+    e = err[:, 0]
+    assert e[-1] < 1e-25 * e[0]
+    assert np.all(np.diff(e) < 0)
+    local = [k for k in range(len(e) - 1) if 1e-25 < e[k + 1] and e[k] < 1e-1]
+    assert len(local) >= 3
+    for k in local:
+        assert e[k + 1] <= 1.0 * e[k] ** 2, (k, e[k], e[k + 1])
+    # The order of convergence, log e_{k+1} / log e_k, is near 2 (not 1: not linear).
+    orders = [np.log(e[k + 1]) / np.log(e[k]) for k in local if e[k] < 1e-3]
+    assert min(orders) > 1.7
+
+
+def test_gauss_newton_rejects_a_vector_task_map():
+    sim = trajrep.paper.simulation(2, 20)
+    with pytest.raises(TypeError, match="ScalarTaskMap"):
+        trajrep.solve(sim.problem, GaussNewton())
+
+
+@pytest.fixture(scope="module")
+def sim1_regularised():
+    problem = penalised(trajrep.paper.simulation(1, 60).problem, 1e-2)
+    lm = trajrep.solve(problem, LevenbergMarquardt(max_steps=100))
+    lbfgs = trajrep.solve(problem, OptaxMinimiser(max_steps=500))
+    return problem, lm, lbfgs
+
+
+def test_lm_and_lbfgs_reach_the_same_regularised_optimum(sim1_regularised):
+    problem, lm, lbfgs = sim1_regularised
+    assert lm.status == trajrep.Status.CONVERGED
+    assert lbfgs.status == trajrep.Status.CONVERGED
+    e_lm, e_bfgs = float(lm.error_final[0]), float(lbfgs.error_final[0])
+    assert e_lm < 0.1 * float(lm.error_initial[0])
+    np.testing.assert_allclose(e_lm, e_bfgs, rtol=1e-6)
+    # Optimality: the L2 gradient of the penalised objective vanishes at LM's optimum.
+    lin = trajrep.linearise(problem, trajrep.RK4(), lm.control)
+    g0 = trajrep.linearise(problem, trajrep.RK4(), problem.u0).alpha
+    assert jnp.linalg.norm(lin.alpha) < 1e-6 * jnp.linalg.norm(g0)
+    # The tracking part is what the penalty leaves: positive and below the objective.
+    assert 0 < float(lm.tracking_error_final[0]) < e_lm
+    # Histories follow the flow's conventions.
+    theta, err = lm.history()
+    assert len(theta) == int(lm.num_steps) + 1
+    np.testing.assert_allclose(err[-1], lm.error_final, rtol=1e-10)
+    assert np.all(np.diff(err[:, 0]) < 0)
+
+
+def test_adam_lowers_the_objective():
+    problem = penalised(trajrep.paper.simulation(1, 50).problem, 1e-2)
+    sol = trajrep.solve(problem, OptaxMinimiser(optax.adam(3e-2), max_steps=60))
+    assert sol.status == trajrep.Status.MAX_STEPS
+    assert float(sol.error_final[0]) < 0.5 * float(sol.error_initial[0])
+    assert np.all(np.isfinite(sol.controls))
+
+
+def test_gauss_newton_vmaps_over_initial_controls():
+    problem = penalised(circle_k1(20), 1e-2)
+    u0 = jnp.stack([problem.u0, problem.u0 + 0.1])
+    solver = LevenbergMarquardt(max_steps=40)
+    sols = jax.vmap(lambda u: trajrep.solve(problem, solver, u0=u))(u0)
+    assert np.all(np.asarray(sols.status) == trajrep.Status.CONVERGED)
+    np.testing.assert_allclose(sols.error_final[0], sols.error_final[1], rtol=1e-8)

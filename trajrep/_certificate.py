@@ -1,0 +1,80 @@
+"""An accuracy certificate: the solver's error against an accurate re-integration.
+
+Every solver in trajrep minimises the *discrete* error: RK4 on the sample grid.
+A control can exploit that grid (for instance by alternating in sign from
+sample to sample, which the RK4 stage averages hide) and reach a discrete error
+far below what the same control achieves on the true system (1). The
+certificate re-integrates the control with an adaptive diffrax solver at tight
+tolerances, stepping exactly to the control's kinks (its jump times), and
+recomputes the tracking part of the task map (6) from those states.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from ._integrate import RK4, AbstractIntegrator, DiffraxIntegrator
+from ._problem import Problem
+
+
+class Certificate(eqx.Module):
+    """The result of :func:`certify`.
+
+    Attributes:
+        error_solver: the tracking error ``e_T`` (no penalty) the solver sees,
+            RK4 on the sample grid, shape ``(s,)``.
+        error_certified: the same quantity from the accurate re-integration.
+        relative_gap: ``|sum(certified) - sum(solver)| / max(sum(certified), atol)``.
+        ok: ``relative_gap <= tolerance`` (and everything finite).
+        tolerance: the tolerance ``ok`` was judged against.
+    """
+
+    error_solver: Float[Array, " s"]
+    error_certified: Float[Array, " s"]
+    relative_gap: Float[Array, ""]
+    ok: Bool[Array, ""]
+    tolerance: Float[Array, ""]
+
+
+def certify(
+    problem: Problem,
+    p: Array,
+    *,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    tolerance: float = 1e-3,
+    integrator: AbstractIntegrator | None = None,
+    max_steps: int = 1 << 18,
+) -> Certificate:
+    """Check the tracking error of the control ``p`` against an accurate re-integration.
+
+    The states of (1) are recomputed with ``diffrax.Tsit5`` under a PID
+    controller at ``rtol``/``atol`` with the control's kinks declared as jump
+    times (:class:`~trajrep.DiffraxIntegrator`), saved at the grid nodes; the
+    tracking error (the trapezoid sum of (6) over those nodes, the same
+    quadrature the solver uses) is compared with the solver's RK4 one. Both
+    sides use the same quadrature on purpose: what is certified is the state
+    integration, the part a grid-exploiting control abuses.
+
+    Args:
+        problem: the :class:`~trajrep.Problem`.
+        p: control parameters (e.g. ``solution.control``).
+        rtol, atol: tolerances of the accurate re-integration.
+        tolerance: the largest relative gap that counts as ``ok``.
+        integrator: the solver's integrator (default :class:`~trajrep.RK4`).
+        max_steps: step budget of the accurate re-integration.
+
+    Returns:
+        A :class:`Certificate`. Traceable (``jax.jit``/``jax.vmap``).
+    """
+    integrator = RK4() if integrator is None else integrator
+    accurate = DiffraxIntegrator(solver=diffrax.Tsit5(), rtol=rtol, atol=atol, max_steps=max_steps)
+    e_solver, _ = integrator.tracking_errors(problem, p)
+    e_true, _ = accurate.tracking_errors(problem, p)
+    a, b = jnp.sum(e_solver), jnp.sum(e_true)
+    gap = jnp.abs(b - a) / jnp.maximum(jnp.abs(b), atol)
+    ok = jnp.isfinite(gap) & (gap <= tolerance)
+    return Certificate(e_solver, e_true, gap, ok, jnp.asarray(tolerance, dtype=gap.dtype))

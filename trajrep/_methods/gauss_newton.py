@@ -1,0 +1,298 @@
+"""Gauss-Newton and Levenberg-Marquardt on the instantaneous map (paper, (2)-(3)).
+
+The discrete K1 (6) is a sum of squares: with the trapezoid weights ``w_k``
+and ``W = diag(w_1..w_r)``,
+
+    e_T(p) = 1/2 ||R(p)||^2 + P(p),   R_k(p) = sqrt(w_k W(t_k)) (y(t_k) - y_d(t_k)),
+
+where ``y(t_k)`` comes from the RK4 rollout of (1) under the control ``p``
+(the instantaneous map (2), sampled) and ``P`` is the task map's quadratic
+control penalty ``(rho/2) p^T M p + (rho'/2) ||u'||^2``. Each iteration solves
+the linearised least-squares problem in the L2 norm of the control
+representation (mass matrix ``M``),
+
+    (J_R^T J_R + H_P + mu M) delta = -(J_R^T R + grad P),
+
+matrix-free: ``J_R v`` is a ``jax.jvp`` and ``J_R^T w`` a ``jax.vjp`` of the
+rollout (the linearised system (3)-(4) and its adjoint), and the system is
+solved by conjugate gradients preconditioned by ``M^{-1}``, the Riesz map of
+the L2 geometry (so CG measures residuals in the dual L2 norm, independent of
+the grid). ``mu`` is adapted by the gain ratio of the actual to the predicted
+decrease (Nielsen's rule), with accept/reject; ``mu = 0`` throughout gives the
+plain Gauss-Newton step, quadratically convergent on zero-residual
+(reproduction) problems.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from .._base import AbstractSolver
+from .._flow import build_solution
+from .._integrate import RK4, AbstractIntegrator
+from .._jacobian import linearise
+from .._problem import Problem
+from .._solution import Solution, Status
+from .._task import ScalarTaskMap
+
+_RUNNING = -1
+
+
+def residuals(problem: Problem, p: Array, integrator: AbstractIntegrator | None = None) -> Array:
+    """``R(p)``, shape ``(N + 1, r)``: ``e_T = 1/2 ||R||^2 + penalty`` for K1 (6)."""
+    integrator = RK4() if integrator is None else integrator
+    grid, task = problem.grid, problem.task
+    ys = jax.vmap(problem.system.output)(integrator.rollout(problem, p))
+    r = ys.shape[-1]
+    w = jax.vmap(lambda t: task.weight(t, r))(grid.ts)
+    res = jax.vmap(task.residual)(grid.ts, ys)
+    return jnp.sqrt(grid.trapezoid_weights[:, None] * w) * res
+
+
+def _vdot(a, b):
+    return jnp.sum(a * b)
+
+
+def conjugate_gradient(matvec, b, precond, rtol: float, max_iter: int):
+    """Preconditioned CG for ``A x = b`` (``A`` symmetric positive semi-definite), ``x0 = 0``.
+
+    Stops when ``r^T P r <= rtol^2 b^T P b`` (the residual in the norm of the
+    preconditioner ``P``), after ``max_iter`` iterations, or on non-positive
+    curvature. Returns ``(x, iterations)``.
+    """
+    z = precond(b)
+    rz = _vdot(b, z)
+    tol2 = rtol**2 * rz
+
+    def cond(c):
+        _, _, _, rz, k, ok = c
+        return (k < max_iter) & (rz > tol2) & ok
+
+    def body(c):
+        x, r, d, rz, k, _ = c
+        Ad = matvec(d)
+        curv = _vdot(d, Ad)
+        ok = curv > 0
+        a = jnp.where(ok, rz / jnp.where(ok, curv, 1.0), 0.0)
+        x = x + a * d
+        r = r - a * Ad
+        z = precond(r)
+        rz_new = _vdot(r, z)
+        d = z + (rz_new / rz) * d
+        return x, r, d, rz_new, k + 1, ok
+
+    init = (jnp.zeros_like(b), b, z, rz, jnp.asarray(0, jnp.int32), jnp.asarray(True))
+    x, *_, k, _ = jax.lax.while_loop(cond, body, init)
+    return x, k
+
+
+class GaussNewton(AbstractSolver):
+    """Gauss-Newton / Levenberg-Marquardt on K1 (6), matrix-free, in the L2 control norm.
+
+    The objective is ``e_T`` of a :class:`~trajrep.ScalarTaskMap` including
+    its control penalty (``control_penalty``/``rate_penalty``), which makes
+    the tracking problem well posed.
+
+    Attributes:
+        damping: initial LM parameter ``mu``, relative to the curvature of the
+            Gauss-Newton model along the L2 gradient at ``p0`` (a Rayleigh
+            quotient, so it is scale-free). ``0`` (the default here) starts
+            with plain Gauss-Newton steps; ``mu`` only grows after a rejected
+            step and is reset to 0 after a very successful one.
+        gtol: converged when the dual L2 norm of the gradient,
+            ``||g||_{M^{-1}}``, falls below ``gtol`` times its initial value.
+        ftol: converged when an accepted step lowers the objective by less
+            than ``ftol`` times its value.
+        xtol: converged when an accepted step is shorter than
+            ``xtol (||p||_M + xtol)`` in the L2 norm.
+        target_atol: converged when the objective falls below it.
+        max_steps: iteration budget (accepted plus rejected; the history length - 1).
+        cg_rtol, cg_rtol_min: the inner CG solve stops at the relative
+            residual ``clip((||g|| / ||g_0||)^2, cg_rtol_min, cg_rtol)`` (an
+            Eisenstat-Walker forcing term: cheap steps while far from the
+            optimum, exact ones, for the quadratic rate, near it).
+        cg_max_iter: iteration budget of one CG solve.
+        accept: minimal gain ratio for accepting a step.
+        max_damping: the solve ends as saturated when ``mu`` (relative)
+            exceeds it: no step can lower the objective any more (round-off).
+        integrator: the rollout of (1) (default :class:`~trajrep.RK4`).
+    """
+
+    damping: float = 0.0
+    gtol: float = 1e-10
+    ftol: float = 1e-13
+    xtol: float = 1e-12
+    target_atol: float = 0.0
+    max_steps: int = eqx.field(static=True, default=100)
+    cg_rtol: float = 1e-2
+    cg_rtol_min: float = 1e-12
+    cg_max_iter: int = eqx.field(static=True, default=500)
+    accept: float = 1e-4
+    max_damping: float = 1e12
+    integrator: AbstractIntegrator = RK4()
+
+    def objective(self, problem: Problem, p: Array) -> Array:
+        """``1/2 ||R(p)||^2 + penalty(p)``: the K1 error ``e_T`` with its penalty, a scalar."""
+        R = residuals(problem, p, self.integrator)
+        return 0.5 * _vdot(R, R) + problem.task.penalty(p, problem.control, problem.grid)
+
+    def _pieces(self, problem, p):
+        """Residual, its linearisation and transpose, the gradient and the penalty Hessian."""
+        control, grid = problem.control, problem.grid
+        R, jvp = jax.linearize(lambda p_: residuals(problem, p_, self.integrator), p)
+        vjp = jax.linear_transpose(jvp, p)
+        grad_pen = jax.grad(problem.task.penalty)
+
+        def hess_pen(v):
+            return jax.jvp(lambda p_: grad_pen(p_, control, grid), (p,), (v,))[1]
+
+        g = vjp(R)[0] + grad_pen(p, control, grid)
+        return R, jvp, vjp, g, hess_pen
+
+    def direction(self, problem: Problem, p: Array, mu: Array | float = 0.0, rtol=None):
+        """The LM step at ``p``: ``(delta, predicted decrease, CG iterations)``.
+
+        ``delta`` solves ``(J_R^T J_R + H_P + mu M) delta = -g`` by
+        ``M^{-1}``-preconditioned CG to the relative tolerance ``rtol``
+        (default ``cg_rtol``); ``mu`` is absolute here.
+        """
+        R, jvp, vjp, g, hess_pen = self._pieces(problem, p)
+        rtol = self.cg_rtol if rtol is None else rtol
+        return self._step(problem, jvp, vjp, g, hess_pen, mu, rtol)
+
+    def _step(self, problem, jvp, vjp, g, hess_pen, mu, rtol):
+        mass = problem.control.mass_diagonal(problem.grid)[:, None]
+
+        def normal(v):
+            return vjp(jvp(v))[0] + hess_pen(v) + mu * mass * v
+
+        delta, iters = conjugate_gradient(normal, -g, lambda r: r / mass, rtol, self.cg_max_iter)
+        Jd = jvp(delta)
+        # Decrease predicted by the quadratic model (without mu).
+        pred = -(_vdot(g, delta) + 0.5 * (_vdot(Jd, Jd) + _vdot(delta, hess_pen(delta))))
+        return delta, pred, iters
+
+    def run(self, problem: Problem, p0: Array) -> Solution:
+        if not isinstance(problem.task, ScalarTaskMap):
+            raise TypeError(
+                f"{type(self).__name__} minimises the scalar task map K1 (ScalarTaskMap); "
+                f"got {type(problem.task).__name__}"
+            )
+        mass = problem.control.mass_diagonal(problem.grid)[:, None]
+        dtype = p0.dtype
+        f0 = self.objective(problem, p0)
+        # Curvature scale of the model along the L2 gradient alpha = M^{-1} g.
+        _, jvp0, _, g0, hess0 = self._pieces(problem, p0)
+        a0 = g0 / mass
+        Ja = jvp0(a0)
+        scale = (_vdot(Ja, Ja) + _vdot(a0, hess0(a0))) / _vdot(a0, mass * a0)
+        scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
+        gnorm0 = jnp.sqrt(_vdot(g0, a0))
+        H = self.max_steps + 1
+        hist_t = jnp.full((H,), jnp.inf, dtype).at[0].set(0.0)
+        hist_e = jnp.full((H, 1), jnp.inf, dtype).at[0, 0].set(f0)
+        status0 = jnp.where(jnp.isfinite(f0), _RUNNING, Status.DIVERGED).astype(jnp.int32)
+        evals0 = jnp.asarray(5, jnp.int32)  # f0, linearise, gradient, scale jvp, final
+        init = (
+            p0,
+            f0,
+            jnp.asarray(self.damping, dtype) * scale,
+            jnp.asarray(2.0, dtype),
+            jnp.asarray(0, jnp.int32),  # iterations
+            jnp.asarray(0, jnp.int32),  # accepted
+            evals0,
+            hist_t,
+            hist_e,
+            status0,
+        )
+
+        def cond(c):
+            return c[-1] == _RUNNING
+
+        def body(c):
+            p, f, mu, nu, k, acc, evals, hist_t, hist_e, _ = c
+            R, jvp, vjp, g, hess_pen = self._pieces(problem, p)
+            gnorm = jnp.sqrt(_vdot(g, g / mass))
+            # Forcing term ~ ||g||^2 (J_R is nearly rank deficient near a zero residual):
+            # inexact steps far away, exact (quadratic) ones near the end.
+            rtol = jnp.clip((gnorm / gnorm0) ** 2, self.cg_rtol_min, self.cg_rtol)
+            delta, pred, iters = self._step(problem, jvp, vjp, g, hess_pen, mu, rtol)
+            p_new = p + delta
+            f_new = self.objective(problem, p_new)
+            evals = evals + 4 + 2 * iters
+            ratio = (f - f_new) / pred
+            # A gradient test at the current p means that no step is needed.
+            done = (gnorm <= self.gtol * gnorm0) | (f <= self.target_atol)
+            good = jnp.isfinite(f_new) & (pred > 0) & (ratio > self.accept) & ~done
+            # Nielsen's update; mu = 0 (Gauss-Newton) stays 0 while the model is good.
+            shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+            mu_good = jnp.where((self.damping == 0.0) & (ratio > 0.75), 0.0, mu * shrink)
+            mu_bad = jnp.where(mu > 0, mu * nu, 1e-3 * scale)
+            mu_next = jnp.where(good, mu_good, mu_bad)
+            nu_next = jnp.where(good, 2.0, 2.0 * nu)
+            p_next = jnp.where(good, p_new, p)
+            f_next = jnp.where(good, f_new, f)
+            acc_next = acc + good.astype(jnp.int32)
+            k_next = k + 1
+            hist_t = jnp.where(good, hist_t.at[acc_next].set(k_next.astype(dtype)), hist_t)
+            hist_e = jnp.where(good, hist_e.at[acc_next, 0].set(f_new), hist_e)
+            step = jnp.sqrt(_vdot(delta, mass * delta))
+            size = jnp.sqrt(_vdot(p, mass * p))
+            converged = done | (good & (f - f_new <= self.ftol * f))
+            converged = converged | (good & (step <= self.xtol * (size + self.xtol)))
+            converged = converged | (f_next <= self.target_atol)
+            status = jnp.where(
+                converged,
+                Status.CONVERGED,
+                jnp.where(
+                    ~jnp.isfinite(gnorm),
+                    Status.DIVERGED,
+                    jnp.where(
+                        mu_next > self.max_damping * scale,
+                        Status.SATURATED,
+                        jnp.where(k_next >= self.max_steps, Status.MAX_STEPS, _RUNNING),
+                    ),
+                ),
+            ).astype(jnp.int32)
+            return (
+                p_next,
+                f_next,
+                mu_next,
+                nu_next,
+                k_next,
+                acc_next,
+                evals,
+                hist_t,
+                hist_e,
+                status,
+            )
+
+        p, f, mu, nu, k, acc, evals, hist_t, hist_e, status = jax.lax.while_loop(cond, body, init)
+        lin = linearise(problem, self.integrator, p)
+        return build_solution(
+            problem,
+            p,
+            lin,
+            theta=hist_t,
+            error_history=hist_e,
+            error_initial=jnp.reshape(f0, (1,)),
+            theta_final=k.astype(dtype),
+            status=status,
+            num_steps=acc,
+            num_rejected=k - acc,
+            num_evaluations=evals,
+        )
+
+
+class LevenbergMarquardt(GaussNewton):
+    """:class:`GaussNewton` with Levenberg-Marquardt damping from the start.
+
+    Attributes:
+        damping: initial ``mu`` relative to the model's curvature along the
+            L2 gradient (default ``1e-3``); adapted by the gain ratio.
+    """
+
+    damping: float = 1e-3
