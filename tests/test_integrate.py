@@ -110,3 +110,16 @@ def test_rollout_kinds_agree_on_states(case):
     s2 = jax.jit(lambda p_: trajrep.DiffraxIntegrator().rollout(problem, p_))(p)
     np.testing.assert_allclose(s1, s2, rtol=1e-12, atol=1e-12)
     assert s1.shape == (problem.grid.num_steps + 1, problem.system.state_dim)
+
+
+@pytest.mark.parametrize(
+    "system", [trajrep.systems.Unicycle(), trajrep.systems.RRbarManipulator(l1=0.4, l2=0.7)]
+)
+def test_builtin_vector_fields_equal_drift_plus_control(system):
+    """The built-in systems fuse f + G u by hand for speed; it must equal the base class's."""
+    key = jax.random.PRNGKey(3)
+    q = jax.random.normal(key, (16, system.state_dim))
+    u = jax.random.normal(jax.random.PRNGKey(4), (16, system.control_dim))
+    fused = jax.vmap(system.vector_field)(q, u)
+    base = jax.vmap(lambda q_, u_: trajrep.ControlAffineSystem.vector_field(system, q_, u_))(q, u)
+    np.testing.assert_allclose(fused, base, rtol=1e-14, atol=1e-14)

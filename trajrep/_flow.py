@@ -81,6 +81,9 @@ class ThetaFlow(AbstractSolver):
         divergence: ``sum(e_T) > divergence * sum(e_T(0))`` counts as diverged.
         max_steps: the θ-step budget (also the history length).
         integrator: the rollout/adjoint kind (default :class:`RK4`).
+        stop_rules: ``False`` integrates to ``theta_max`` exactly, with no
+            early stop (and no ``dtheta_min``): the flow map at a fixed θ, the
+            form to differentiate through with ``jax.grad``.
     """
 
     gamma: float | Array = 1.0
@@ -97,6 +100,7 @@ class ThetaFlow(AbstractSolver):
     theta_max: float | None = None
     divergence: float = 1e3
     max_steps: int = eqx.field(static=True, default=2048)
+    stop_rules: bool = eqx.field(static=True, default=True)
     integrator: AbstractIntegrator = RK4()
 
     def _eps2_per_error(self, lin0: Linearisation):
@@ -159,7 +163,7 @@ class ThetaFlow(AbstractSolver):
             controller = diffrax.PIDController(
                 rtol=self.rtol,
                 atol=self.atol,
-                dtmin=self.dtheta_min / gamma if self.dtheta_min else None,
+                dtmin=self.dtheta_min / gamma if self.dtheta_min and self.stop_rules else None,
                 force_dtmin=False,
             )
             dt0 = 0.05 / gamma
@@ -179,7 +183,7 @@ class ThetaFlow(AbstractSolver):
                 ]
             ),
             stepsize_controller=controller,
-            event=diffrax.Event(stop),
+            event=diffrax.Event(stop) if self.stop_rules else None,
             max_steps=self.max_steps,
             throw=False,
         )

@@ -64,6 +64,12 @@ class RRbarManipulator(ControlAffineSystem):
         zero = jnp.zeros_like(m21)
         return jnp.stack([zero, zero, zero + 1.0, -m21 / m22])[:, None]
 
+    def vector_field(self, q, u):
+        # Same f + G u as the base class, as one expression: XLA then fuses each RK4
+        # stage into one kernel, which is what the rollout's speed on CPU depends on.
+        m21, m22, n21 = self._passive_row(q)
+        return jnp.stack([q[2], q[3], u[0], -(n21 * q[2] + m21 * u[0]) / m22])
+
     def output(self, q):
         l1, l2 = self.l1, self.l2
         return jnp.stack(

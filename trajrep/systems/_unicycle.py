@@ -24,5 +24,9 @@ class Unicycle(ControlAffineSystem):
         zero, one = jnp.zeros_like(c), jnp.ones_like(c)
         return jnp.stack([jnp.stack([c, zero]), jnp.stack([s, zero]), jnp.stack([zero, one])])
 
+    def vector_field(self, q, u):
+        # f + G u as one expression (one fused kernel per RK4 stage on CPU).
+        return jnp.stack([u[0] * jnp.cos(q[2]), u[0] * jnp.sin(q[2]), u[1]])
+
     def output(self, q):
         return q
