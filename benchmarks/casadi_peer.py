@@ -53,8 +53,18 @@ def _dynamics(ca, system):
     raise NotImplementedError(f"no CasADi model of {type(system).__name__}")
 
 
-def ipopt(sim: trajrep.paper.Simulation, target: float, accurate_error, max_iter: int = 3000):
-    """Solve the discrete problem by IPOPT; returns a result dict like the other peers."""
+def ipopt(
+    sim: trajrep.paper.Simulation,
+    target: float,
+    accurate_error,
+    max_iter: int = 3000,
+    rho: float = 0.0,
+):
+    """Solve the discrete problem by IPOPT; returns a result dict like the other peers.
+
+    ``rho > 0`` adds trajrep's control penalty ``(rho/2) sum_k w_k |u_k|^2`` (the
+    lumped L2 norm of the sampled control), so both solve the same problem.
+    """
     import casadi as ca
 
     problem = sim.problem
@@ -79,8 +89,10 @@ def ipopt(sim: trajrep.paper.Simulation, target: float, accurate_error, max_iter
     X = ca.MX.sym("X", n, N + 1)
     U = ca.MX.sym("U", m, N + 1)
     shoot = step.map(N)(X[:, :-1], U[:, :-1], U[:, 1:]) - X[:, 1:]
-    cost = ca.mtimes(lag.map(N + 1)(X, yd.T), tw)
+    tracking = ca.mtimes(lag.map(N + 1)(X, yd.T), tw)
+    cost = tracking + 0.5 * rho * ca.mtimes(ca.sum1(U**2), tw)
     nlp = {"x": ca.veccat(X, U), "f": cost, "g": ca.vec(shoot)}
+    tracking_fn = ca.Function("tracking", [X], [tracking])
     opts = {
         "expand": True,
         "print_time": False,
@@ -112,6 +124,8 @@ def ipopt(sim: trajrep.paper.Simulation, target: float, accurate_error, max_iter
     w = np.asarray(out["x"]).ravel()
     p = w[n * (N + 1) :].reshape(N + 1, m)
     err = float(out["f"])
+    X_opt = np.asarray(out["x"]).ravel()[: n * (N + 1)].reshape(N + 1, n).T
+    tracking_part = float(tracking_fn(X_opt))
     accurate = accurate_error(problem, p)
     reached = err <= target and accurate <= target * 1.01
     return dict(
@@ -119,6 +133,8 @@ def ipopt(sim: trajrep.paper.Simulation, target: float, accurate_error, max_iter
         time_s=run_s,
         compile_s=setup_s,
         error=err,
+        objective=err,
+        tracking=tracking_part,
         error_accurate=accurate,
         # IPOPT iterates are infeasible until the end: only the final point counts.
         time_to_target_s=run_s if reached else None,
