@@ -28,6 +28,7 @@ from ._integrate import RK4 as RK4
 from ._integrate import AbstractIntegrator as AbstractIntegrator
 from ._integrate import ClassicalRK4 as ClassicalRK4
 from ._integrate import DiffraxIntegrator as DiffraxIntegrator
+from ._implicit import implicit_solve as implicit_solve
 from ._io import load_metadata as load_metadata
 from ._io import load_solution as load_solution
 from ._io import save_solution as save_solution

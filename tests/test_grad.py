@@ -1,0 +1,232 @@
+"""Gradients through a solve: the θ-flow at a fixed θ and the implicit route.
+
+Each route's ``jax.grad`` of the final tracking error of the paper's
+Simulation 1 (small N) with respect to a system parameter (RR̄ ``l1``),
+``q0``, a desired-trajectory parameter (the line's length) and a few more
+(``γ``; the weights and ``ρ``) is compared with central finite differences of
+the same jitted function. The implicit gradient is also compared with
+``jax.grad`` through an unrolled Newton iteration (a different derivative of
+the same stationary point), and run under ``jax.vmap``.
+"""
+
+import equinox as eqx
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import trajrep
+from trajrep._implicit import _objective, implicit_solve
+
+jax.config.update("jax_enable_x64", True)
+
+N = 40
+RHO = 1e-2
+FD_RTOL = 1e-5
+
+
+def _real(x):
+    # An explicit dtype: a weak-typed leaf would come back strong from ravel_pytree's
+    # unravel (in the FD loop) and force a recompilation.
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+def _central_differences(value, params):
+    """Central differences of ``value`` at ``params``, one per scalar leaf entry."""
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    out = []
+    for i in range(flat.size):
+        h = 1e-4 * max(abs(float(flat[i])), 0.05)
+        up, down = value(unravel(flat.at[i].add(h))), value(unravel(flat.at[i].add(-h)))
+        out.append((float(up) - float(down)) / (2 * h))
+    return np.array(out)
+
+
+def _flat(tree):
+    return np.asarray(jax.flatten_util.ravel_pytree(tree)[0])
+
+
+def _assert_matches_fd(grad, fd, rtol=FD_RTOL):
+    assert np.all(np.isfinite(grad)) and np.all(grad != 0.0)
+    rel = np.abs(grad - fd) / np.abs(fd)
+    assert np.all(rel <= rtol), f"relative errors {rel}"
+
+
+# ----------------------------------------------------------------- implicit route
+
+
+def _regularised(num_steps=N):
+    sim = trajrep.paper.simulation(1, num_steps=num_steps)
+    return eqx.tree_at(lambda pr: pr.task.control_penalty, sim.problem, RHO)
+
+
+def _with(problem, params):
+    """``problem`` with l1, q0, the line's length, the weights and ρ from ``params``."""
+    l1, q0, length, weights, rho = params
+    return eqx.tree_at(
+        lambda pr: (
+            pr.system.l1,
+            pr.q0,
+            pr.task.desired.length,
+            pr.task.weights,
+            pr.task.control_penalty,
+        ),
+        problem,
+        (l1, q0, length, weights, rho),
+    )
+
+
+IMPLICIT_PARAMS = (
+    _real(0.5),
+    _real([0.1, -0.2, 0.0, 0.0]),
+    _real(1.0),
+    _real([1.0, 1.0]),
+    _real(RHO),
+)
+SOLVER = trajrep.LevenbergMarquardt()
+
+
+@pytest.fixture(scope="module")
+def implicit_case():
+    problem = _regularised()
+
+    def final_tracking(params):
+        sol = implicit_solve(_with(problem, params), SOLVER)
+        return sol.tracking_error_final[0], (sol.status, sol.control)
+
+    value_and_grad = jax.jit(jax.value_and_grad(final_tracking, has_aux=True))
+    (value, aux), grad = value_and_grad(IMPLICIT_PARAMS)
+    return problem, value_and_grad, value, aux, grad
+
+
+def test_implicit_solve_is_a_converged_solve(implicit_case):
+    problem, _, value, (status, control), _ = implicit_case
+    assert int(status) == trajrep.Status.CONVERGED
+    sol = trajrep.solve(_with(problem, IMPLICIT_PARAMS), SOLVER)
+    np.testing.assert_allclose(float(value), float(sol.tracking_error_final[0]), rtol=1e-12)
+    np.testing.assert_allclose(control, sol.control, rtol=0, atol=1e-12)
+
+
+def test_implicit_gradient_matches_finite_differences(implicit_case):
+    # l1 (system), q0, the line's length (y_d), the weights, ρ: all against central FD of the
+    # same jitted value (same LM settings), which is a different solve at each point.
+    _, value_and_grad, _, _, grad = implicit_case
+    fd = _central_differences(lambda p: value_and_grad(p)[0][0], IMPLICIT_PARAMS)
+    _assert_matches_fd(_flat(grad), fd)
+
+
+def test_implicit_gradient_matches_unrolled_newton(implicit_case):
+    # The two derivatives of p*(φ) must agree: the implicit function theorem (CG on
+    # Hessian-vector products, custom VJP) and forward-mode autodiff through a fixed number
+    # of dense Newton steps on ∇Φ = 0 that start off the optimum.
+    problem, _, _, (_, p_implicit), g_implicit = implicit_case
+    integ = trajrep.RK4()
+    # A start that does not depend on φ, off the optimum, so the unrolled map's
+    # derivative is that of the iteration, not of the start.
+    wiggle = jnp.cos(jnp.linspace(0.0, 3.0, p_implicit.shape[0]))[:, None]
+    p_start = jax.lax.stop_gradient(p_implicit) + 1e-3 * wiggle
+
+    def newton(params, iterations=5):
+        pr = _with(problem, params)
+        shape = p_start.shape
+
+        def phi(x):
+            return _objective(pr, integ, x.reshape(shape))
+
+        def step(_, x):
+            return x - jnp.linalg.solve(jax.hessian(phi)(x), jax.grad(phi)(x))
+
+        p = jax.lax.fori_loop(0, iterations, step, p_start.ravel()).reshape(shape)
+        return integ.tracking_errors(pr, p)[0][0], p
+
+    g_newton, p_newton = jax.jit(jax.jacfwd(newton, has_aux=True))(IMPLICIT_PARAMS)
+    # LM stops at a relative gradient ~1e-9; Newton polishes to round-off.
+    np.testing.assert_allclose(p_newton, p_implicit, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(_flat(g_implicit), _flat(g_newton), rtol=1e-6)
+
+
+def test_implicit_gradient_under_vmap(implicit_case):
+    # A batch of three l1 values gives the gradients of three separate (jitted) calls.
+    problem, value_and_grad = implicit_case[:2]
+
+    def final_tracking(l1):
+        params = (l1,) + IMPLICIT_PARAMS[1:]
+        return implicit_solve(_with(problem, params), SOLVER).tracking_error_final[0]
+
+    l1s = _real([0.45, 0.5, 0.55])
+    values, grads = jax.jit(jax.vmap(jax.value_and_grad(final_tracking)))(l1s)
+    single = [value_and_grad((x,) + IMPLICIT_PARAMS[1:]) for x in l1s]
+    np.testing.assert_allclose(values, [float(v) for (v, _), _ in single], rtol=1e-12)
+    np.testing.assert_allclose(grads, [float(g[0]) for _, g in single], rtol=1e-9)
+    assert np.unique(np.round(np.asarray(grads), 6)).size == 3  # three different gradients
+
+
+def test_implicit_gradient_of_the_states(implicit_case):
+    # Gradients reach every p*-dependent field, not only the errors: a scalar of the
+    # states (the end angle of the first joint) against FD.
+    problem = implicit_case[0]
+
+    def end_angle(l1):
+        params = (l1,) + IMPLICIT_PARAMS[1:]
+        return implicit_solve(_with(problem, params), SOLVER).states[-1, 0]
+
+    value_and_grad = jax.jit(jax.value_and_grad(end_angle))
+    x = _real(0.5)
+    g = float(value_and_grad(x)[1])
+    h = 5e-5
+    fd = (float(value_and_grad(x + h)[0]) - float(value_and_grad(x - h)[0])) / (2 * h)
+    assert g == pytest.approx(fd, rel=FD_RTOL)
+
+
+def test_implicit_solve_rejects_bad_options():
+    problem = _regularised(num_steps=10)
+    with pytest.raises(ValueError, match="linear_solver_rtol"):
+        implicit_solve(problem, linear_solver_rtol=0.0)
+    with pytest.raises(ValueError, match="max_cg_iter"):
+        implicit_solve(problem, max_cg_iter=0)
+    with pytest.raises(TypeError, match="solver"):
+        implicit_solve(problem, solver="lm")
+
+
+# ------------------------------------------------------------ through the θ-flow
+
+FLOW_PARAMS = (
+    _real(0.5),
+    _real([0.1, -0.2, 0.0, 0.0]),
+    _real(1.0),
+    _real(3.0),  # γ
+)
+
+
+@pytest.fixture(scope="module", params=["fixed", "adaptive"])
+def flow_case(request):
+    # The paper's Simulation 1 (ρ = 0), the flow map at θ = 0.5, no stop rules.
+    problem = trajrep.paper.simulation(1, num_steps=N).problem
+    if request.param == "fixed":
+        options = dict(dtheta=0.05, max_steps=16)  # Tsit5, fixed Δθ: a smooth map of φ
+    else:
+        options = dict(max_steps=64)  # adaptive Tsit5 (the default controller)
+
+    def final_tracking(params):
+        l1, q0, length, gamma = params
+        pr = eqx.tree_at(
+            lambda pr: (pr.system.l1, pr.q0, pr.task.desired.length), problem, (l1, q0, length)
+        )
+        solver = trajrep.ThetaFlow(gamma=gamma, theta_max=0.5, stop_rules=False, **options)
+        sol = trajrep.solve(pr, solver)
+        return sol.tracking_error_final[0], sol.theta_final
+
+    value_and_grad = jax.jit(jax.value_and_grad(final_tracking, has_aux=True))
+    (value, theta), grad = value_and_grad(FLOW_PARAMS)
+    return request.param, value_and_grad, value, theta, grad
+
+
+def test_flow_gradient_matches_finite_differences(flow_case):
+    kind, value_and_grad, value, theta, grad = flow_case
+    assert float(theta) == pytest.approx(0.5)
+    assert float(value) < 0.2  # the flow has lowered the error (e_T(0) is about 0.28)
+    fd = _central_differences(lambda p: value_and_grad(p)[0][0], FLOW_PARAMS)
+    # Fixed Δθ: the exact derivative of the discrete flow map (FD agrees to ~1e-9). Adaptive:
+    # the step-size controller's own dependence on φ is not differentiated (~1e-6).
+    _assert_matches_fd(_flat(grad), fd, rtol=1e-7 if kind == "fixed" else FD_RTOL)
