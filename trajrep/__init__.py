@@ -24,11 +24,11 @@ from ._control import LegendreControl as LegendreControl
 from ._control import SampledControl as SampledControl
 from ._flow import ThetaFlow as ThetaFlow
 from ._grid import TimeGrid as TimeGrid
+from ._implicit import implicit_solve as implicit_solve
 from ._integrate import RK4 as RK4
 from ._integrate import AbstractIntegrator as AbstractIntegrator
 from ._integrate import ClassicalRK4 as ClassicalRK4
 from ._integrate import DiffraxIntegrator as DiffraxIntegrator
-from ._implicit import implicit_solve as implicit_solve
 from ._io import load_metadata as load_metadata
 from ._io import load_solution as load_solution
 from ._io import save_solution as save_solution
