@@ -126,10 +126,13 @@ class ThetaFlow(AbstractSolver):
         target = self.target_atol + self.target_rtol * e0
         gamma = jnp.asarray(self.gamma, dtype=p0.dtype)
 
-        def field(theta, x, args):
-            lin = linearise(problem, integ, x.reshape(shape))
+        def direction(lin):
+            # dp/dθ of (13) with the singularity-robust inverse.
             eps2 = c_eps * jnp.sum(lin.errors)
             return -gamma * pseudo_inverse(lin, lin.errors, eps2).ravel()
+
+        def field(theta, x, args):
+            return direction(linearise(problem, integ, x.reshape(shape)))
 
         def lagging(theta, e):
             # How far e_T lags behind the decay law (11), e_T(0) exp(-γθ), in log units.
@@ -192,33 +195,28 @@ class ThetaFlow(AbstractSolver):
         p = x_end[0].reshape(shape)
         lin, e, saturated, bad = verdict(theta_end[0], p)
         # At dt_min: stiff (the smallest step is fine) or blowing up (it is not)?
-        probe = p.ravel() + (self.dtheta_min or 0.0) / gamma * field(theta_end[0], p.ravel(), None)
+        probe = p.ravel() + (self.dtheta_min or 0.0) / gamma * direction(lin)
         e_probe = jnp.sum(integ.errors(problem, probe.reshape(shape))[0])
         blows_up = ~jnp.isfinite(e_probe) | (e_probe > self.divergence * e0)
-        status = jnp.where(
-            bad,
-            Status.DIVERGED,
-            jnp.where(
+        result = sol.result
+        status = jnp.select(
+            [
+                bad,
                 e <= target,
+                saturated,
+                result == diffrax.RESULTS.max_steps_reached,
+                result == diffrax.RESULTS.successful,
+                (result == diffrax.RESULTS.dt_min_reached) & ~blows_up,
+            ],
+            [
+                Status.DIVERGED,
                 Status.CONVERGED,
-                jnp.where(
-                    saturated,
-                    Status.SATURATED,
-                    jnp.where(
-                        sol.result == diffrax.RESULTS.max_steps_reached,
-                        Status.MAX_STEPS,
-                        jnp.where(
-                            sol.result == diffrax.RESULTS.successful,
-                            Status.THETA_MAX,
-                            jnp.where(
-                                (sol.result == diffrax.RESULTS.dt_min_reached) & ~blows_up,
-                                Status.SATURATED,
-                                Status.DIVERGED,
-                            ),
-                        ),
-                    ),
-                ),
-            ),
+                Status.SATURATED,
+                Status.MAX_STEPS,
+                Status.THETA_MAX,
+                Status.SATURATED,
+            ],
+            default=Status.DIVERGED,
         ).astype(jnp.int32)
         stats = sol.stats
         accepted = stats["num_accepted_steps"]

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._integrate import AbstractIntegrator
+from ._integrate import RK4, AbstractIntegrator
 from ._problem import Problem
 
 
@@ -52,8 +52,6 @@ def alpha(problem: Problem, p: Array, integrator: AbstractIntegrator | None = No
 
     For a sampled control, ``alpha[i, k]`` approximates ``alpha_i(t_k)`` of (17)-(18).
     """
-    from ._integrate import RK4
-
     return linearise(problem, RK4() if integrator is None else integrator, p).alpha
 
 
