@@ -5,26 +5,35 @@ because ``J`` is the exact derivative of the discrete error and ``J#`` an
 exact right inverse in the control's own L2 geometry; only the θ
 integrator's error remains.
 
-Why the stop rules. The flow is not benign near its end:
+Why the stop rules. Along its path the flow is the L2 steepest-descent curve
+of ``e_T`` (K1: ``dp/dθ ∝ -alpha``), run at the speed ``γ e_T / ||alpha||^2``
+that makes the decay law hold. That speed is what makes its end hard:
 
 * On a tracking problem (non-admissible ``y_d``) the error saturates at
-  ``e* > 0`` while ``||alpha|| -> 0``; the undamped flow speed
-  ``γ e / ||alpha||`` blows up in finite θ. We use the singularity-robust
-  inverse ``alpha (Gamma + eps^2 I)^{-1}``, which realises the decay rate
-  ``γ rho`` with ``rho = 1^T Gamma (Gamma + eps^2)^{-1} e / 1^T e`` in
-  ``(0, 1]``; when ``rho < saturation`` the error has stopped falling at the
-  commanded rate and the solve ends as ``SATURATED``. ``eps^2`` is
-  ``damping`` times the mean eigenvalue of ``Gamma`` at θ = 0, so the rule
-  reads "the gradient has fallen by a factor ``sqrt(damping)``".
-* On a reproduction problem the flow turns stiff as ``e -> 0`` (it is a
-  rescaled gradient flow whose stiffness grows like the condition number of
-  the Gauss-Newton matrix). An explicit adaptive solver (Tsit5) follows the
-  exponential stretch with few steps; the stop at the target error
-  ``target_atol + target_rtol e_T(0)`` ends it before stiffness dominates.
-  An implicit θ solver would need the dense Jacobian of the flow field
-  (dim p squared), which costs more than the steps it saves.
-* Non-finite values, or an error grown past ``divergence * e_T(0)``, end the
-  solve as ``DIVERGED``; the step budget ends it as ``MAX_STEPS``.
+  ``e* > 0`` while ``||alpha|| -> 0``; the undamped speed blows up in finite
+  θ. We use the singularity-robust inverse ``alpha (Gamma + eps^2 I)^{-1}``
+  with ``eps^2 = damping * kappa_0 * e_T``, ``kappa_0 = mean eig Gamma(u_0) /
+  e_T(0)``: scale-free, in proportion on a zero-residual problem (where
+  ``||alpha||^2 ~ e_T``) and dominant as ``||alpha||^2 / e_T -> 0``. It
+  realises the rate ``γ rho``, ``rho = 1^T Gamma (Gamma + eps^2)^{-1} e /
+  1^T e`` in ``(0, 1]``.
+* The flow turns stiff as ``||alpha||^2 / e_T`` falls (its stiffness is about
+  ``γ e_T λ_max(H) / ||alpha||^2``), on reproduction problems too through the
+  conditioning of the Gauss-Newton matrix. An explicit adaptive solver
+  (Tsit5) follows the exponential stretch with few steps, then needs ever
+  smaller ``Δθ``. An implicit θ solver would need the Jacobian of the flow
+  field (dim p squared, or a Krylov solve per stage); we stop instead.
+
+So the solve ends as ``SATURATED`` when the error has stopped falling at a
+useful rate: ``rho < saturation``, or ``e_T`` lags the decay law by more than
+``law_tolerance`` (log units), or the adaptive ``Δθ`` must fall below
+``dtheta_min / γ`` (one step would lower ``e_T`` by less than ``dtheta_min``).
+It ends as ``CONVERGED`` at ``target_atol + target_rtol e_T(0)``; as
+``DIVERGED`` on non-finite values or an error above ``divergence * e_T(0)``
+(also when the smallest allowed step blows up); as ``MAX_STEPS`` on the step
+budget and ``THETA_MAX`` at the θ horizon. The well-posed alternative that
+reaches the optimum is a penalised task map with :class:`trajrep.GaussNewton`
+or :class:`trajrep.OptaxMinimiser`.
 """
 
 from __future__ import annotations
@@ -70,7 +79,8 @@ class ThetaFlow(AbstractSolver):
             saturated when the step ``Δθ`` must fall below ``dtheta_min / γ``,
             i.e. when one step can lower ``e_T`` by less than a fraction
             ``dtheta_min`` (the flow has turned stiff). ``None`` disables it.
-        damping: ``eps^2`` relative to the mean eigenvalue of ``Gamma(u_0)``.
+        damping: ``eps^2 / (kappa_0 e_T)``, the singularity-robust damping
+            relative to the initial ratio ``kappa_0`` of ``mean eig Gamma`` to ``e_T``.
         saturation: the ``rho`` below which the solve ends as saturated.
         law_tolerance: the solve also ends as saturated when
             ``log(e_T / (e_T(0) exp(-γθ))) > law_tolerance``: the error no
