@@ -33,6 +33,7 @@ from ._flow import ThetaFlow
 from ._problem import Problem
 from ._solution import Solution, Status
 from ._solve import _solve
+from ._validate import check_entry
 
 BATCH_AXIS = "batch"
 """Name of the mesh axis that :func:`solve_sharded` splits the batch over."""
@@ -208,10 +209,7 @@ def solve_batch(
         >>> sols.status, sols.error_final[:, 0]
     """
     solver = ThetaFlow() if solver is None else solver
-    if not isinstance(problem, Problem):
-        raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
-    if not isinstance(solver, AbstractSolver):
-        raise TypeError(f"solver must be a trajrep solver; got {type(solver).__name__}")
+    check_entry(problem, solver)
     args, size = _batched_args(problem, solver, u0, q0, gamma, desired)
     if problem_axes is not None:
         psize = _problem_batch_size(problem, problem_axes)
@@ -404,10 +402,7 @@ def solve_sharded(
         The batched :class:`Solution`, sharded over the mesh's batch axis.
     """
     solver = ThetaFlow() if solver is None else solver
-    if not isinstance(problem, Problem):
-        raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
-    if not isinstance(solver, AbstractSolver):
-        raise TypeError(f"solver must be a trajrep solver; got {type(solver).__name__}")
+    check_entry(problem, solver)
     mesh = batch_mesh() if mesh is None else mesh
     if BATCH_AXIS not in mesh.axis_names:
         raise ValueError(f"mesh needs an axis named {BATCH_AXIS!r}; got {mesh.axis_names}")

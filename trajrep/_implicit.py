@@ -55,7 +55,7 @@ from ._jacobian import Linearisation
 from ._methods.gauss_newton import LevenbergMarquardt, conjugate_gradient
 from ._problem import Problem
 from ._solution import Solution
-from ._validate import check_initial_control, check_solver
+from ._validate import check_entry, check_initial_control
 
 
 def _integrator(solver: AbstractSolver) -> AbstractIntegrator:
@@ -188,14 +188,10 @@ def implicit_solve(
         >>> jax.grad(final_tracking_error)(jnp.asarray(0.5))
     """
     solver = LevenbergMarquardt() if solver is None else solver
-    if not isinstance(problem, Problem):
-        raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
-    if not isinstance(solver, AbstractSolver):
-        raise TypeError(f"solver must be a trajrep solver; got {type(solver).__name__}")
+    check_entry(problem, solver)
     if not linear_solver_rtol > 0:
         raise ValueError(f"linear_solver_rtol must be positive; got {linear_solver_rtol!r}")
     if int(max_cg_iter) < 1:
         raise ValueError(f"max_cg_iter must be at least 1; got {max_cg_iter!r}")
-    check_solver(solver)
     p0 = problem.u0 if u0 is None else check_initial_control(problem, u0)
     return _implicit_solve(problem, solver, p0, float(linear_solver_rtol), int(max_cg_iter))

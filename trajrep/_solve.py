@@ -9,7 +9,7 @@ from ._base import AbstractSolver
 from ._flow import ThetaFlow
 from ._problem import Problem
 from ._solution import Solution, Status
-from ._validate import check_initial_control, check_solver
+from ._validate import check_entry, check_initial_control
 
 
 def solve(
@@ -35,11 +35,7 @@ def solve(
         reuses the compiled code.
     """
     solver = ThetaFlow() if solver is None else solver
-    if not isinstance(problem, Problem):
-        raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
-    if not isinstance(solver, AbstractSolver):
-        raise TypeError(f"solver must be a trajrep solver; got {type(solver).__name__}")
-    check_solver(solver)
+    check_entry(problem, solver)
     p0 = problem.u0 if u0 is None else check_initial_control(problem, u0)
     return _solve(problem, solver, p0, throw)
 

@@ -306,3 +306,16 @@ def _check_penalties(task) -> None:
                 f"{name} applies to the scalar task map K1 (ScalarTaskMap); a VectorTaskMap "
                 f"would add it to every component. Got {name}={value!r} on a VectorTaskMap"
             )
+
+
+def check_entry(problem, solver) -> None:
+    """The checks every public entry point (solve, solve_batch, ...) starts with:
+    the types of ``problem`` and ``solver``, then the solver's options."""
+    from ._base import AbstractSolver
+    from ._problem import Problem
+
+    if not isinstance(problem, Problem):
+        raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
+    if not isinstance(solver, AbstractSolver):
+        raise TypeError(f"solver must be a trajrep solver; got {type(solver).__name__}")
+    check_solver(solver)
