@@ -85,6 +85,10 @@ class RK4(AbstractIntegrator):
             scan. ``"autodiff"``: ``jax.vjp`` through the scan.
             ``"checkpoint"``: the same with ``jax.checkpoint`` on the step.
             All three give the same numbers up to rounding.
+        jacobian: how the structured adjoint forms the per-step Jacobians:
+            ``"fwd"`` (``jax.jacfwd``), ``"rev"`` (``jax.jacrev``) or ``"auto"``
+            (reverse mode when ``3m >= 2n``, the faster choice on both paper
+            systems). Only the speed differs.
     """
 
     adjoint: Literal["structured", "autodiff", "checkpoint"] = eqx.field(
@@ -115,9 +119,11 @@ class RK4(AbstractIntegrator):
         states = self.rollout(problem, p)
         step = jax.tree_util.Partial(_rk4_step, system, grid.step)
         # dq_{k+1}/dq_k (N, n, n) and dq_{k+1}/da_k (N, n, 3, m), all steps at
-        # once: forward mode needs n + 3m tangents, reverse mode n cotangents.
+        # once: forward mode needs n + 3m tangents, reverse mode n cotangents but
+        # a costlier pass. Measured (N = 1000, CPU): reverse wins slightly on the
+        # unicycle (3m = 2n), forward wins by ~1.5x on the RR̄ arm (3m < 2n).
         n, m = system.state_dim, system.control_dim
-        mode = self.jacobian if self.jacobian != "auto" else ("rev" if 3 * m > n else "fwd")
+        mode = self.jacobian if self.jacobian != "auto" else ("rev" if 3 * m >= 2 * n else "fwd")
         jac = jax.jacrev if mode == "rev" else jax.jacfwd
         Fq, Fa = jax.vmap(jac(step, argnums=(0, 1)))(states[:-1], a)
 
@@ -132,7 +138,9 @@ class RK4(AbstractIntegrator):
         # Discrete costate, rows are components of e: lam_k = Lq_k + lam_{k+1} Fq_k.
         def back(lam_next, x):
             L_k, F_k = x
-            return L_k + lam_next @ F_k, lam_next
+            # A broadcast-sum, not `@`: XLA:CPU fuses it into the loop body, while
+            # some small dot shapes (s = 2, n = 4) become a library call per step, ~15x slower.
+            return L_k + jnp.sum(lam_next[:, :, None] * F_k[None], axis=1), lam_next
 
         _, lam_next = jax.lax.scan(back, Lq[-1], (Lq[:-1], Fq), reverse=True)
         ga = jnp.einsum("ksn,knbm->ksbm", lam_next, Fa)  # (N, s, 3, m)

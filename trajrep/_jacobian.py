@@ -63,7 +63,10 @@ def pseudo_inverse(lin: Linearisation, eta: Array, damping: Array | float = 0.0)
     ``||alpha|| -> 0``.
     """
     s = lin.gram.shape[0]
-    coef = jnp.linalg.solve(lin.gram + damping * jnp.eye(s, dtype=lin.gram.dtype), eta)
+    if s == 1:  # K1: a division, not an LU factorisation (measurable per θ-step)
+        coef = eta / (lin.gram[0] + damping)
+    else:
+        coef = jnp.linalg.solve(lin.gram + damping * jnp.eye(s, dtype=lin.gram.dtype), eta)
     return jnp.tensordot(coef, lin.alpha, axes=1)
 
 
