@@ -47,7 +47,10 @@ def run_case(k: int, rho: float, samples: int, repeats: int) -> list[dict]:
     problem = eqx.tree_at(lambda p: p.task.control_penalty, sim.problem, rho)
     sim = trajrep.paper.Simulation(k, sim.title, problem, sim.gamma)
     solvers = {
+        "multiple-shoot": trajrep.MultipleShooting(max_steps=300),
+        "ms-gauss-newton": trajrep.MultipleShooting(hessian="gauss-newton", max_steps=300),
         "lm": trajrep.LevenbergMarquardt(max_steps=300),
+        "lm-cg": trajrep.LevenbergMarquardt(max_steps=300, linear_solver="cg"),
         "lbfgs": trajrep.OptaxMinimiser(max_steps=5000),
         "theta-flow": sim.solver(),
     }
@@ -115,13 +118,13 @@ def main(argv=None) -> int:
     for k, rho in CASES:
         rows += run_case(k, rho, args.samples, args.repeats)
     head = (
-        "sim  rho     method        status     objective    tracking     certified    "
+        "sim  rho     method          status     objective    tracking     certified    "
         "time s   max|u|   gap/IPOPT  speedup"
     )
     print(head)
     for r in rows:
         print(
-            f"{r['simulation']:<4} {r['rho']:<7.0e} {r['method']:<13} {r['status']:<10} "
+            f"{r['simulation']:<4} {r['rho']:<7.0e} {r['method']:<15} {r['status']:<10} "
             f"{r['objective']:<12.6e} {r['tracking']:<12.6e} {r['certified']:<12.6e} "
             f"{r['time_s']:<8.3f} {r['max_control']:<8.3f} "
             f"{r.get('objective_gap_to_ipopt', float('nan')):<+10.1e} "

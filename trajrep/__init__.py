@@ -40,6 +40,7 @@ from ._jacobian import paper_pseudo_inverse as paper_pseudo_inverse
 from ._jacobian import pseudo_inverse as pseudo_inverse
 from ._methods import GaussNewton as GaussNewton
 from ._methods import LevenbergMarquardt as LevenbergMarquardt
+from ._methods import MultipleShooting as MultipleShooting
 from ._methods import OptaxMinimiser as OptaxMinimiser
 from ._problem import Problem as Problem
 from ._solution import Solution as Solution

@@ -110,6 +110,23 @@ class RK4(AbstractIntegrator):
         _, qs = jax.lax.scan(body, problem.q0, _stage_controls(problem, p))
         return jnp.concatenate([problem.q0[None], qs], axis=0)
 
+    def step_jacobians(self, problem: Problem, states: Array, a: Array) -> tuple[Array, Array]:
+        """Jacobians of the RK4 step at every interval, all at once.
+
+        Returns ``dq_{k+1}/dq_k`` ``(N, n, n)`` and ``dq_{k+1}/da_k``
+        ``(N, n, 3, m)`` with ``a_k = (u_k, u_{k+1/2}, u_{k+1})`` (the step's
+        stage controls) at the states ``states[:N]``.
+        """
+        system = problem.system
+        step = jax.tree_util.Partial(_rk4_step, system, problem.grid.step)
+        # Forward mode needs n + 3m tangents, reverse mode n cotangents but a
+        # costlier pass. Measured (N = 1000, CPU): reverse wins slightly on the
+        # unicycle (3m = 2n), forward wins by ~1.5x on the RR̄ arm (3m < 2n).
+        n, m = system.state_dim, system.control_dim
+        mode = self.jacobian if self.jacobian != "auto" else ("rev" if 3 * m >= 2 * n else "fwd")
+        jac = jax.jacrev if mode == "rev" else jax.jacfwd
+        return jax.vmap(jac(step, argnums=(0, 1)))(states[: a.shape[0]], a)
+
     def errors_and_jacobian(self, problem, p):
         if self.adjoint != "structured":
             return super().errors_and_jacobian(problem, p)
@@ -117,15 +134,7 @@ class RK4(AbstractIntegrator):
         (nodes, mids), pullback = jax.vjp(lambda p_: problem.control.stage_values(p_, grid), p)
         a = jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
         states = self.rollout(problem, p)
-        step = jax.tree_util.Partial(_rk4_step, system, grid.step)
-        # dq_{k+1}/dq_k (N, n, n) and dq_{k+1}/da_k (N, n, 3, m), all steps at
-        # once: forward mode needs n + 3m tangents, reverse mode n cotangents but
-        # a costlier pass. Measured (N = 1000, CPU): reverse wins slightly on the
-        # unicycle (3m = 2n), forward wins by ~1.5x on the RR̄ arm (3m < 2n).
-        n, m = system.state_dim, system.control_dim
-        mode = self.jacobian if self.jacobian != "auto" else ("rev" if 3 * m >= 2 * n else "fwd")
-        jac = jax.jacrev if mode == "rev" else jax.jacfwd
-        Fq, Fa = jax.vmap(jac(step, argnums=(0, 1)))(states[:-1], a)
+        Fq, Fa = self.step_jacobians(problem, states, a)
 
         def errors_of_states(qs):
             ys = jax.vmap(system.output)(qs)
@@ -133,17 +142,7 @@ class RK4(AbstractIntegrator):
 
         e, cost_pullback = jax.vjp(errors_of_states, states)
         (Lq,) = jax.vmap(cost_pullback)(jnp.eye(e.shape[0], dtype=e.dtype))  # (s, N+1, n)
-        Lq = jnp.swapaxes(Lq, 0, 1)  # (N+1, s, n)
-
-        # Discrete costate, rows are components of e: lam_k = Lq_k + lam_{k+1} Fq_k.
-        def back(lam_next, x):
-            L_k, F_k = x
-            # A broadcast-sum, not `@`: XLA:CPU fuses it into the loop body, while
-            # some small dot shapes (s = 2, n = 4) become a library call per step, ~15x slower.
-            return L_k + jnp.sum(lam_next[:, :, None] * F_k[None], axis=1), lam_next
-
-        _, lam_next = jax.lax.scan(back, Lq[-1], (Lq[:-1], Fq), reverse=True)
-        ga = jnp.einsum("ksn,knbm->ksbm", lam_next, Fa)  # (N, s, 3, m)
+        ga = stage_gradients(Fq, Fa, jnp.swapaxes(Lq, 0, 1))  # (N, s, 3, m)
         s = e.shape[0]
         g_nodes = jnp.zeros((grid.num_steps + 1, s, nodes.shape[-1]), e.dtype)
         g_nodes = g_nodes.at[:-1].add(ga[:, :, 0]).at[1:].add(ga[:, :, 2])
@@ -151,6 +150,24 @@ class RK4(AbstractIntegrator):
         (J,) = jax.vmap(lambda gn, gm: pullback((gn, gm)), in_axes=(1, 1))(g_nodes, g_mids)
         pen, g_pen = jax.value_and_grad(task.penalty)(p, problem.control, grid)
         return e + pen, J + g_pen[None], states
+
+
+def stage_gradients(Fq: Array, Fa: Array, Lq: Array) -> Array:
+    """Gradients of ``s`` state functionals with respect to each step's stage controls.
+
+    The discrete costate recursion ``lam_k = Lq_k + lam_{k+1} F_k`` (rows are
+    the ``s`` functionals, ``Lq`` of shape ``(N+1, s, n)`` their explicit
+    derivatives at the nodes), then ``lam_{k+1} dq_{k+1}/da_k``: shape ``(N, s, 3, m)``.
+    """
+
+    def back(lam_next, x):
+        L_k, F_k = x
+        # A broadcast-sum, not `@`: XLA:CPU fuses it into the loop body, while
+        # some small dot shapes (s = 2, n = 4) become a library call per step, ~15x slower.
+        return L_k + jnp.sum(lam_next[:, :, None] * F_k[None], axis=1), lam_next
+
+    _, lam_next = jax.lax.scan(back, Lq[-1], (Lq[:-1], Fq), reverse=True)
+    return jnp.einsum("ksn,knbm->ksbm", lam_next, Fa)
 
 
 _rk4_tableau = diffrax.ButcherTableau(

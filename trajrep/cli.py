@@ -110,7 +110,7 @@ METHODS: dict[str, Method] = {
     "gauss-newton": Method(
         "gauss-newton",
         None,
-        "Gauss-Newton on the instantaneous map, matrix-free CG (K1 only)",
+        "Gauss-Newton on the instantaneous map, exact O(N) Riccati steps (K1 only)",
         lambda: None,
         make_solver=lambda sim: trajrep.GaussNewton(),
     ),
@@ -120,6 +120,13 @@ METHODS: dict[str, Method] = {
         "Levenberg-Marquardt on the instantaneous map (K1 only)",
         lambda: None,
         make_solver=lambda sim: trajrep.LevenbergMarquardt(),
+    ),
+    "multiple-shooting": Method(
+        "multiple-shooting",
+        None,
+        "lifted (multiple-shooting) Newton/SQP, O(N) Riccati steps, filter (K1 only)",
+        lambda: None,
+        make_solver=lambda sim: trajrep.MultipleShooting(),
     ),
     "lbfgs": Method(
         "lbfgs",

@@ -17,13 +17,18 @@ matrix-free: ``J_R v`` is a ``jax.jvp`` and ``J_R^T w`` a ``jax.vjp`` of the
 rollout (the linearised system (3)-(4) and its adjoint), and the system is
 solved by conjugate gradients preconditioned by ``M^{-1}``, the Riesz map of
 the L2 geometry (so CG measures residuals in the dual L2 norm, independent of
-the grid). ``mu`` is adapted by the gain ratio of the actual to the predicted
-decrease (Nielsen's rule), with accept/reject; ``mu = 0`` throughout gives the
-plain Gauss-Newton step, quadratically convergent on zero-residual
-(reproduction) problems.
+the grid). Or exactly, in O(N): for a sampled control and the RK4 rollout
+the linearised problem is a discrete time-varying LQ problem, solved by a
+Riccati recursion (:func:`trajrep._riccati.solve_lq`), one backward and one
+forward sweep per iteration, whatever the conditioning. ``mu`` is adapted
+by the gain ratio of the actual to the predicted decrease (Nielsen's rule),
+with accept/reject; ``mu = 0`` throughout gives the plain Gauss-Newton step,
+quadratically convergent on zero-residual (reproduction) problems.
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import equinox as eqx
 import jax
@@ -31,10 +36,12 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from .._base import AbstractSolver
+from .._control import SampledControl
 from .._flow import build_solution
-from .._integrate import RK4, AbstractIntegrator
+from .._integrate import RK4, AbstractIntegrator, stage_gradients
 from .._jacobian import linearise
 from .._problem import Problem
+from .._riccati import linear_response, solve_lq
 from .._solution import Solution, Status
 from .._task import ScalarTaskMap
 
@@ -54,6 +61,91 @@ def residuals(problem: Problem, p: Array, integrator: AbstractIntegrator | None 
 
 def _vdot(a, b):
     return jnp.sum(a * b)
+
+
+class RiccatiModel(eqx.Module):
+    """The Gauss-Newton model at ``p`` in the form :func:`solve_lq` takes (sampled control).
+
+    Attributes:
+        F, P, Q: the linearised RK4 step ``dq_{k+1} = F dq_k + P du_k + Q du_{k+1}``.
+        D, R: the residual model ``R_k + D_k dq_k`` (``D = sqrt(w W) C``).
+        H, O: diagonal and off-diagonal ``m x m`` blocks of the penalty Hessian.
+        grad_penalty: the penalty's gradient, shaped like ``p``.
+        grad: the objective's gradient ``J_R^T R + grad P``, shaped like ``p``.
+    """
+
+    F: Array
+    P: Array
+    Q: Array
+    D: Array
+    R: Array
+    H: Array
+    O: Array
+    grad_penalty: Array
+    grad: Array
+
+
+def model_curvature(problem: Problem, model: RiccatiModel, v: Array) -> Array:
+    """``v^T (J_R^T J_R + H_P) v``: the Gauss-Newton model's curvature along ``v``."""
+    Jv = jnp.einsum("kri,ki->kr", model.D, linear_response(model.F, model.P, model.Q, v))
+    quad = _vdot(v, jnp.einsum("kij,kj->ki", model.H, v))
+    quad = quad + 2.0 * _vdot(v[:-1], jnp.einsum("kij,kj->ki", model.O, v[1:]))
+    return _vdot(Jv, Jv) + quad
+
+
+def penalty_blocks(problem: Problem, p: Array) -> tuple[Array, Array]:
+    """Blocks ``H_kk`` ``(N+1, m, m)`` and ``H_{k,k+1}`` ``(N, m, m)`` of the penalty Hessian.
+
+    The penalty of a sampled control couples neighbouring samples at most, so
+    ``3m`` Hessian-vector products with probes on every third sample recover
+    the block-tridiagonal Hessian exactly.
+    """
+    control, grid = problem.control, problem.grid
+    K, m = p.shape
+    grad_pen = jax.grad(problem.task.penalty)
+
+    def hvp(v):
+        return jax.jvp(lambda p_: grad_pen(p_, control, grid), (p,), (v,))[1]
+
+    k = jnp.arange(K)
+    probes = jnp.stack(
+        [
+            jnp.zeros_like(p).at[:, j].set((k % 3 == c).astype(p.dtype))
+            for c in range(3)
+            for j in range(m)
+        ]
+    )  # (3m, K, m), probe (c, j) = e_j on the samples k = c (mod 3)
+    Hv = jax.vmap(hvp)(probes).reshape(3, m, K, m)
+    colour = k % 3
+    # H_kk[:, j] = (H e_j^(k))_k ; H_{k,k+1}[j, :] = (H e_j^(k))_{k+1}.
+    diag = jnp.moveaxis(Hv[colour, :, k, :], 1, 2)  # (K, m, m): [k, i, j]
+    off = Hv[colour[:-1], :, k[1:], :]  # (K-1, m, m): [k, j, i]
+    return diag, off
+
+
+def riccati_model(problem: Problem, integrator: RK4, p: Array) -> RiccatiModel:
+    """Linearise the rollout, the residuals and the penalty at ``p`` for :func:`solve_lq`."""
+    system, task, grid = problem.system, problem.task, problem.grid
+    (nodes, mids), pullback = jax.vjp(lambda p_: problem.control.stage_values(p_, grid), p)
+    a = jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
+    states = integrator.rollout(problem, p)
+    Fq, Fa = integrator.step_jacobians(problem, states, a)
+    ys = jax.vmap(system.output)(states)
+    r = ys.shape[-1]
+    w = jax.vmap(lambda t: task.weight(t, r))(grid.ts)
+    sw = jnp.sqrt(grid.trapezoid_weights[:, None] * w)
+    R = sw * jax.vmap(task.residual)(grid.ts, ys)
+    D = sw[:, :, None] * jax.vmap(jax.jacfwd(system.output))(states)
+    # Gradient of 1/2 |R|^2 by the discrete costate, as in RK4's structured adjoint.
+    ga = stage_gradients(Fq, Fa, jnp.einsum("kri,kr->ki", D, R)[:, None, :])[:, 0]
+    g_nodes = jnp.zeros_like(nodes).at[:-1].add(ga[:, 0]).at[1:].add(ga[:, 2])
+    (g_track,) = pullback((g_nodes, ga[:, 1]))
+    g_pen = jax.grad(task.penalty)(p, problem.control, grid)
+    H, O = penalty_blocks(problem, p)
+    # Linear interpolation: u_{k+1/2} = (u_k + u_{k+1}) / 2.
+    P = Fa[:, :, 0] + 0.5 * Fa[:, :, 1]
+    Q = Fa[:, :, 2] + 0.5 * Fa[:, :, 1]
+    return RiccatiModel(Fq, P, Q, D, R, H, O, g_pen, g_track + g_pen)
 
 
 def conjugate_gradient(matvec, b, precond, rtol: float, max_iter: int):
@@ -119,6 +211,11 @@ class GaussNewton(AbstractSolver):
         max_damping: the solve ends as saturated when ``mu`` (relative)
             exceeds it: no step can lower the objective any more (round-off).
         integrator: the rollout of (1) (default :class:`~trajrep.RK4`).
+        linear_solver: how each step's linear system is solved. ``"riccati"``:
+            exactly, by the O(N) Riccati recursion (sampled controls with the
+            RK4 integrator's structured adjoint); ``"cg"``: matrix-free
+            conjugate gradients (any control and integrator); ``"auto"``
+            (default): Riccati where it applies, else CG.
     """
 
     damping: float = 0.0
@@ -133,6 +230,41 @@ class GaussNewton(AbstractSolver):
     accept: float = 1e-4
     max_damping: float = 1e12
     integrator: AbstractIntegrator = RK4()
+    linear_solver: Literal["auto", "cg", "riccati"] = eqx.field(static=True, default="auto")
+
+    def uses_riccati(self, problem: Problem) -> bool:
+        """Whether steps are solved by the Riccati recursion on ``problem``."""
+        applies = (
+            isinstance(problem.control, SampledControl)
+            and isinstance(self.integrator, RK4)
+            and self.integrator.adjoint == "structured"
+        )
+        if self.linear_solver == "riccati" and not applies:
+            raise ValueError(
+                "linear_solver='riccati' needs a SampledControl and the RK4 integrator with "
+                f"adjoint='structured'; got {type(problem.control).__name__} and "
+                f"{self.integrator!r}. Use linear_solver='cg'."
+            )
+        return applies and self.linear_solver != "cg"
+
+    def riccati_step(self, problem: Problem, model: RiccatiModel, mu: Array | float):
+        """The exact LM step from ``model``: ``(delta, predicted decrease)``; ``mu`` absolute."""
+        mass = problem.control.mass_diagonal(problem.grid)
+        m = model.H.shape[-1]
+        H = model.H + (mu * mass)[:, None, None] * jnp.eye(m, dtype=model.H.dtype)
+        n = model.F.shape[-1]
+        zeros_n = jnp.zeros((model.F.shape[0], n), model.F.dtype)
+        dq, delta, _ = solve_lq(
+            model.F, model.P, model.Q, zeros_n, model.D, model.R, H, model.O,
+            model.grad_penalty, jnp.zeros((n,), model.F.dtype),
+        )  # fmt: skip
+        Jd = jnp.einsum("kri,ki->kr", model.D, dq)
+        quad_pen = jnp.sum(delta * jnp.einsum("kij,kj->ki", model.H, delta))
+        quad_pen = quad_pen + 2.0 * jnp.sum(
+            delta[:-1] * jnp.einsum("kij,kj->ki", model.O, delta[1:])
+        )
+        pred = -(_vdot(model.grad, delta) + 0.5 * (_vdot(Jd, Jd) + quad_pen))
+        return delta, pred
 
     def objective(self, problem: Problem, p: Array) -> Array:
         """``1/2 ||R(p)||^2 + penalty(p)``: the K1 error ``e_T`` with its penalty, a scalar."""
@@ -185,10 +317,16 @@ class GaussNewton(AbstractSolver):
         dtype = p0.dtype
         f0 = self.objective(problem, p0)
         # Curvature scale of the model along the L2 gradient alpha = M^{-1} g.
-        _, jvp0, _, g0, hess0 = self._pieces(problem, p0)
+        if self.uses_riccati(problem):
+            model0 = riccati_model(problem, self.integrator, p0)
+            g0 = model0.grad
+            curv0 = model_curvature(problem, model0, g0 / mass)
+        else:
+            _, jvp0, _, g0, hess0 = self._pieces(problem, p0)
+            Ja = jvp0(g0 / mass)
+            curv0 = _vdot(Ja, Ja) + _vdot(g0 / mass, hess0(g0 / mass))
         a0 = g0 / mass
-        Ja = jvp0(a0)
-        scale = (_vdot(Ja, Ja) + _vdot(a0, hess0(a0))) / _vdot(a0, mass * a0)
+        scale = curv0 / _vdot(a0, mass * a0)
         scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
         gnorm0 = jnp.sqrt(_vdot(g0, a0))
         H = self.max_steps + 1
@@ -212,17 +350,26 @@ class GaussNewton(AbstractSolver):
         def cond(c):
             return c[-1] == _RUNNING
 
+        riccati = self.uses_riccati(problem)
+
         def body(c):
             p, f, mu, nu, k, acc, evals, hist_t, hist_e, _ = c
-            R, jvp, vjp, g, hess_pen = self._pieces(problem, p)
-            gnorm = jnp.sqrt(_vdot(g, g / mass))
-            # Forcing term ~ ||g||^2 (J_R is nearly rank deficient near a zero residual):
-            # inexact steps far away, exact (quadratic) ones near the end.
-            rtol = jnp.clip((gnorm / gnorm0) ** 2, self.cg_rtol_min, self.cg_rtol)
-            delta, pred, iters = self._step(problem, jvp, vjp, g, hess_pen, mu, rtol)
+            if riccati:
+                model = riccati_model(problem, self.integrator, p)
+                g = model.grad
+                gnorm = jnp.sqrt(_vdot(g, g / mass))
+                delta, pred = self.riccati_step(problem, model, mu)
+                evals = evals + 2
+            else:
+                R, jvp, vjp, g, hess_pen = self._pieces(problem, p)
+                gnorm = jnp.sqrt(_vdot(g, g / mass))
+                # Forcing term ~ ||g||^2 (J_R is nearly rank deficient near a zero residual):
+                # inexact steps far away, exact (quadratic) ones near the end.
+                rtol = jnp.clip((gnorm / gnorm0) ** 2, self.cg_rtol_min, self.cg_rtol)
+                delta, pred, iters = self._step(problem, jvp, vjp, g, hess_pen, mu, rtol)
+                evals = evals + 4 + 2 * iters
             p_new = p + delta
             f_new = self.objective(problem, p_new)
-            evals = evals + 4 + 2 * iters
             ratio = (f - f_new) / pred
             # A gradient test at the current p means that no step is needed.
             done = (gnorm <= self.gtol * gnorm0) | (f <= self.target_atol)

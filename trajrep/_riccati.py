@@ -1,0 +1,163 @@
+"""The linear-quadratic subproblem of a Gauss-Newton step, solved in O(N) by a Riccati recursion.
+
+Linearising the discrete tracking problem around a control (and, for multiple
+shooting, around shooting states) gives the time-varying linear system (3) of
+the paper, sampled by the RK4 step:
+
+    dq_{k+1} = F_k dq_k + P_k du_k + Q_k du_{k+1} + d_k,    dq_0 = e_0,
+
+(``du_k`` and ``du_{k+1}`` both enter step k because the control is linear
+between samples; ``d_k`` is a defect, zero for single shooting) and the
+quadratic model of the objective
+
+    sum_k  1/2 |c_k + D_k dq_k|^2 + g_k . du_k + 1/2 du_k^T H_k du_k
+         + sum_k  du_k^T O_k du_{k+1}.
+
+With the augmented state ``x_k = (dq_k, du_k)`` and the input
+``v_k = du_{k+1}`` this is a discrete LQ problem with cross terms; the backward
+Riccati recursion and a forward sweep solve it exactly in O(N (n + m)^3).
+In homogeneous coordinates ``(x, 1)`` the affine terms (defects, gradients)
+are matrix entries, so that each backward step is two small matrix products,
+an unrolled SPD solve of size m and one more product: a ``lax.scan`` whose
+body XLA fuses into a few kernels (small ``dot``s would become one library
+call each per step).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+
+def _mm(a: Array, b: Array) -> Array:
+    """``a @ b`` for small matrices, as a fused broadcast-sum."""
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
+def _mv(a: Array, v: Array) -> Array:
+    return jnp.sum(a * v[None, :], axis=1)
+
+
+def spd_solve(H: Array, B: Array) -> Array:
+    """``H^{-1} B`` for a small SPD ``H`` (m x m), ``B`` of shape ``(m, ...)``.
+
+    Unrolled Cholesky (m is static and small), so that inside a ``lax.scan``
+    it fuses instead of calling LAPACK once per step.
+    """
+    m = H.shape[0]
+    L = [[None] * m for _ in range(m)]
+    for j in range(m):
+        s = H[j, j] - sum(L[j][i] ** 2 for i in range(j))
+        L[j][j] = jnp.sqrt(s)
+        for r in range(j + 1, m):
+            L[r][j] = (H[r, j] - sum(L[r][i] * L[j][i] for i in range(j))) / L[j][j]
+    y = []
+    for j in range(m):
+        y.append((B[j] - sum(L[j][i] * y[i] for i in range(j))) / L[j][j])
+    x = [None] * m
+    for j in reversed(range(m)):
+        x[j] = (y[j] - sum(L[i][j] * x[i] for i in range(j + 1, m))) / L[j][j]
+    return jnp.stack(x)
+
+
+def solve_lq(
+    F: Array,
+    P: Array,
+    Q: Array,
+    d: Array,
+    D: Array,
+    c: Array,
+    H: Array,
+    O: Array,
+    g: Array,
+    e0: Array,
+    curvature: Array | None = None,
+) -> tuple[Array, Array, Array]:
+    """Minimise the LQ model above; return ``(dq, du, lam)``.
+
+    ``dq`` ``(N+1, n)`` and ``du`` ``(N+1, m)`` are the minimiser; ``lam``
+    ``(N, n)`` are the multipliers of the dynamics constraints (the gradient
+    of the optimal cost-to-go with respect to ``dq_{k+1}``), which a merit
+    function for multiple shooting needs.
+
+    Args:
+        F: ``(N, n, n)`` state transition of each step.
+        P, Q: ``(N, n, m)``: how ``du_k`` and ``du_{k+1}`` enter step k.
+        d: ``(N, n)`` defects (zeros for single shooting).
+        D: ``(N+1, r, n)`` and c: ``(N+1, r)``: the residual model ``c_k + D_k dq_k``.
+        H: ``(N+1, m, m)`` and g: ``(N+1, m)``: curvature and gradient of the
+            control terms at each sample (penalty Hessian, LM damping).
+        O: ``(N, m, m)``: the coupling ``du_k^T O_k du_{k+1}`` of neighbouring samples.
+        e0: ``(n,)`` the fixed ``dq_0``.
+        curvature: optional ``(N+1, n+2m, n+2m)`` extra Hessian terms over
+            ``(dq_k, du_k, du_{k+1})`` (the second-order terms of an exact
+            Newton/SQP step; the ``du_{k+1}`` part of the last one is unused).
+
+    The model must be strictly convex in ``du`` (a positive penalty or damping
+    makes it so); otherwise the result is not finite.
+    """
+    N, n, m = P.shape
+    dtype = F.dtype
+    z = n + m
+    y = z + 1  # homogeneous coordinates (x, 1): affine terms become matrix entries
+    w = y + m
+    # Stage costs over (x, 1) with x = (dq, du): [[blockdiag(D^T D, H), (D^T c, g)], [., 0]].
+    DtD = jnp.einsum("kri,krj->kij", D, D)
+    Dtc = jnp.einsum("kri,kr->ki", D, c)
+    G = jnp.zeros((N + 1, w, w), dtype)
+    G = G.at[:, :n, :n].set(DtD).at[:, n:z, n:z].set(H)
+    G = G.at[:, :n, z].set(Dtc).at[:, z, :n].set(Dtc).at[:, n:z, z].set(g).at[:, z, n:z].set(g)
+    # ... and the coupling du_k^T O_k v_k with the input v_k = du_{k+1}.
+    G = G.at[:N, n:z, y:].set(O).at[:N, y:, n:z].set(jnp.swapaxes(O, 1, 2))
+    if curvature is not None:
+        idx = jnp.concatenate([jnp.arange(z), jnp.arange(y, w)])
+        G = G.at[:, idx[:, None], idx[None, :]].add(curvature)
+    # (x_k, 1, v_k) -> (x_{k+1}, 1): dq' = F dq + P du + d + Q v, du' = v.
+    Z = jnp.zeros((N, y, w), dtype)
+    Z = Z.at[:, :n, :n].set(F).at[:, :n, n:z].set(P).at[:, :n, z].set(d).at[:, :n, y:].set(Q)
+    Z = Z.at[:, n:z, y:].set(jnp.eye(m, dtype=dtype)).at[:, z, z].set(1.0)
+
+    def backward(Pn, x):
+        Gk, Zk = x
+        # Hessian of the Q-function over (x, 1, v): two fused products per step.
+        Hq = Gk + _mm(Zk.T, _mm(Pn, Zk))
+        K = -spd_solve(Hq[y:, y:], Hq[y:, :y])  # v = K (x, 1)
+        Pk = Hq[:y, :y] + _mm(Hq[:y, y:], K)
+        return 0.5 * (Pk + Pk.T), (K, Pn)
+
+    P0, (K, Pnext) = jax.lax.scan(backward, G[-1, :y, :y], (G[:-1], Z), reverse=True)
+    du0 = -spd_solve(P0[n:z, n:z], P0[n:z, z] + _mv(P0[n:z, :n], e0))
+    x0 = jnp.concatenate([e0, du0, jnp.ones((1,), dtype)])
+
+    def forward(x, yk):
+        Zk, Kk = yk
+        x_next = _mv(Zk, jnp.concatenate([x, _mv(Kk, x)]))
+        return x_next, x_next
+
+    _, xs = jax.lax.scan(forward, x0, (Z, K))
+    lam = jnp.einsum("kiz,kz->ki", Pnext[:, :n], xs)
+    xs = jnp.concatenate([x0[None], xs], axis=0)
+    return xs[:, :n], xs[:, n:z], lam
+
+
+def linear_response(F: Array, P: Array, Q: Array, du: Array) -> Array:
+    """``dq`` of ``dq_{k+1} = F_k dq_k + P_k du_k + Q_k du_{k+1}``, ``dq_0 = 0``.
+
+    The directional derivative of the rollout along ``du`` (a forward sweep,
+    the discrete counterpart of the paper's (3)); shape ``(N+1, n)``.
+    """
+    drive = _bmv(P, du[:-1]) + _bmv(Q, du[1:])
+
+    def forward(x, y):
+        Fk, bk = y
+        x_next = _mv(Fk, x) + bk
+        return x_next, x_next
+
+    x0 = jnp.zeros(F.shape[-1], F.dtype)
+    _, xs = jax.lax.scan(forward, x0, (F, drive))
+    return jnp.concatenate([x0[None], xs], axis=0)
+
+
+def _bmv(A: Array, v: Array) -> Array:
+    return jnp.einsum("kij,kj->ki", A, v)
