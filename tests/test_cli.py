@@ -93,6 +93,17 @@ def test_solve_method_and_gamma(tmp_path, capsys):
     assert rec["method"] == "euler" and rec["paper_class"] == 2
 
 
+def test_solve_multiple_shooting_with_a_penalty(tmp_path, capsys):
+    path = tmp_path / "ms.json"
+    args = ["solve", "--simulation", "1", "--method", "multiple-shooting", "--rho", "1e-2"]
+    assert cli.main([*args, "--samples", str(N), "--json", str(path), "--quiet"]) == 0
+    rec = json.loads(path.read_text())
+    assert rec["method"] == "multiple-shooting" and rec["status"] == "converged"
+    # The objective carries the penalty; the certified tracking error matches the solver's.
+    assert rec["objective"] > rec["error_final"] > 0
+    assert abs(rec["error_certified"] / rec["error_final"] - 1) < 2e-2
+
+
 def test_python_dash_m(tmp_path):
     path = tmp_path / "sim2.json"
     cmd = [sys.executable, "-m", "trajrep", "solve", "--simulation", "2", "--samples", "50"]

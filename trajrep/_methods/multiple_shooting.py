@@ -158,25 +158,18 @@ class MultipleShooting(AbstractSolver):
 
         step = jax.tree_util.Partial(_rk4_step, problem.system, grid.step)
         n = S0.shape[1]
-        # (ds, du_k, du_{k+1}) -> (ds, a_k): the stage controls of linear interpolation.
-        eye = jnp.eye(m, dtype=dtype)
-        E = jnp.zeros((n + 3 * m, n + 2 * m), dtype).at[:n, :n].set(jnp.eye(n, dtype=dtype))
-        E = E.at[n : n + m, n : n + m].set(eye).at[n + 2 * m :, n + m :].set(eye)
-        E = E.at[n + m : n + 2 * m, n:].set(0.5 * jnp.concatenate([eye, eye], axis=1))
+
+        def weighted_step(x, lk):
+            # lam_{k+1} . phi(s_k, a_k) over x = (s_k, u_k, u_{k+1}), with the stage
+            # controls of linear interpolation: the Hessian comes out in the
+            # variables of the Riccati recursion, (n + 2m)^2 entries per step.
+            s_, u0, u1 = x[:n], x[n : n + m], x[n + m :]
+            return _vdot(lk, step(s_, jnp.stack([u0, 0.5 * (u0 + u1), u1])))
 
         def curvature(S, U, lam, R):
             """Second-order terms of the Lagrangian, ``(N+1, n+2m, n+2m)``."""
-            a = self._stage(problem, U)
-
-            def weighted_step(s, ak, lk):
-                return _vdot(lk, step(s, ak.reshape(3, m)))
-
-            hs = jax.vmap(jax.hessian(weighted_step, argnums=(0, 1)))
-            (Hss, Hsa), (Has, Haa) = hs(S[:-1], a.reshape(a.shape[0], 3 * m), lam)
-            Hstep = jnp.concatenate(
-                [jnp.concatenate([Hss, Hsa], 2), jnp.concatenate([Has, Haa], 2)], 1
-            )
-            Hstep = jnp.einsum("ai,kab,bj->kij", E, Hstep, E)
+            X = jnp.concatenate([S[:-1], U[:-1], U[1:]], axis=1)
+            Hstep = jax.vmap(jax.hessian(weighted_step))(X, lam)
             sw, _ = self._residuals(problem, S)
 
             def weighted_residual(s, t, swk, rk):
