@@ -7,8 +7,9 @@
 2. Multistart with ``K`` (default 16) starts on Simulation 1 against the paper's
    ``u0`` alone: the final ``e_T`` of both.
 
-The batch is timed as one ``jax.vmap`` (``solve_batch``, the GPU layout) and as
-a compiled loop of single solves (``solve_batch(..., chunk_size=1)``); with
+The batch is timed as one ``jax.vmap`` (``solve_batch``, the GPU layout), as
+a compiled loop of single solves (``solve_batch(..., chunk_size=1)``) and as a
+loop over vmapped chunks of 8 (``chunk_size=8``, cache-sized on a CPU); with
 several devices (e.g. ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` on a
 CPU) also by ``solve_sharded``.
 
@@ -58,10 +59,14 @@ def bench_batch(num_steps: int, batch: int, repeats: int, seed: int) -> dict:
     def looped():
         return _batch.solve_batch(problem, solver, u0=u0, chunk_size=1)
 
+    def chunked():
+        return _batch.solve_batch(problem, solver, u0=u0, chunk_size=8)
+
     _, compile_single = _timed(lambda: trajrep.solve(problem, solver, u0=u0[0]))
     _, compile_batch = _timed(batched)
     _, compile_loop = _timed(looped)
-    t_single, t_batch, t_loop = [], [], []
+    _, compile_chunk = _timed(chunked)
+    t_single, t_batch, t_loop, t_chunk = [], [], [], []
     for _ in range(repeats):
         one, t = _timed(singles)
         t_single.append(t / batch)
@@ -69,6 +74,8 @@ def bench_batch(num_steps: int, batch: int, repeats: int, seed: int) -> dict:
         t_batch.append(t / batch)
         _, t = _timed(looped)
         t_loop.append(t / batch)
+        _, t = _timed(chunked)
+        t_chunk.append(t / batch)
     e_one = np.array([float(s.error_final.sum()) for s in one])
     e_batch = np.asarray(sols.error_final.sum(-1))
     res = {
@@ -79,12 +86,14 @@ def bench_batch(num_steps: int, batch: int, repeats: int, seed: int) -> dict:
         "single_per_problem_s": statistics.median(t_single),
         "batch_per_problem_s": statistics.median(t_batch),
         "loop_per_problem_s": statistics.median(t_loop),
+        "chunk8_per_problem_s": statistics.median(t_chunk),
         "single_runs_s": t_single,
         "batch_runs_s": t_batch,
         "loop_runs_s": t_loop,
         "first_call_single_s": compile_single,
         "first_call_batch_s": compile_batch,
         "first_call_loop_s": compile_loop,
+        "first_call_chunk8_s": compile_chunk,
         "statuses_equal": bool(
             np.array_equal(np.asarray(sols.status), np.array([int(s.status) for s in one]))
         ),
@@ -165,6 +174,10 @@ def main(argv=None) -> dict:
     print(
         f"{'solve_batch(chunk_size=1)':<28}{1e3 * b['loop_per_problem_s']:>18.3f}"
         f"{b['first_call_loop_s']:>16.2f}"
+    )
+    print(
+        f"{'solve_batch(chunk_size=8)':<28}{1e3 * b['chunk8_per_problem_s']:>18.3f}"
+        f"{b['first_call_chunk8_s']:>16.2f}"
     )
     if "sharded_per_problem_s" in b:
         print(
