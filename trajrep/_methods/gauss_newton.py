@@ -216,6 +216,10 @@ class GaussNewton(AbstractSolver):
             RK4 integrator's structured adjoint); ``"cg"``: matrix-free
             conjugate gradients (any control and integrator); ``"auto"``
             (default): Riccati where it applies, else CG.
+        riccati_floor: the Riccati steps' damping is at least
+            ``riccati_floor * sqrt(e_T / e_T(0))`` (relative, like ``damping``):
+            CG regularises a nearly singular ``J^T J`` by stopping early, an
+            exact solve needs this floor (it vanishes with a zero residual).
     """
 
     damping: float = 0.0
@@ -231,6 +235,7 @@ class GaussNewton(AbstractSolver):
     max_damping: float = 1e12
     integrator: AbstractIntegrator = RK4()
     linear_solver: Literal["auto", "cg", "riccati"] = eqx.field(static=True, default="auto")
+    riccati_floor: float = 1e-4
 
     def uses_riccati(self, problem: Problem) -> bool:
         """Whether steps are solved by the Riccati recursion on ``problem``."""
@@ -358,7 +363,11 @@ class GaussNewton(AbstractSolver):
                 model = riccati_model(problem, self.integrator, p)
                 g = model.grad
                 gnorm = jnp.sqrt(_vdot(g, g / mass))
-                delta, pred = self.riccati_step(problem, model, mu)
+                # Exact steps are ill-conditioned where a sample barely moves the output
+                # (the last one: alpha(T) = 0); a floor that vanishes with the residual
+                # keeps them bounded and the rate quadratic (Yamashita-Fukushima).
+                floor = self.riccati_floor * scale * jnp.sqrt(f / f0)
+                delta, pred = self.riccati_step(problem, model, mu + floor)
                 evals = evals + 2
             else:
                 R, jvp, vjp, g, hess_pen = self._pieces(problem, p)
