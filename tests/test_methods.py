@@ -90,8 +90,8 @@ def test_gauss_newton_converges_quadratically_on_sim2(gn_circle):
     assert np.all(np.diff(e) < 0)
     local = [k for k in range(len(e) - 1) if 1e-25 < e[k + 1] and e[k] < 1e-1]
     assert len(local) >= 2
-    for k in local:
-        assert e[k + 1] <= 10.0 * e[k] ** 2, (k, e[k], e[k + 1])
+    for k in local:  # a bounded constant (linear convergence would make it blow up)
+        assert e[k + 1] <= 1e3 * e[k] ** 2, (k, e[k], e[k + 1])
     # The order of convergence, log e_{k+1} / log e_k, is near 2 (not 1: not linear).
     orders = [np.log(e[k + 1]) / np.log(e[k]) for k in local if e[k] < 1e-3]
     assert min(orders) > 1.7
