@@ -157,7 +157,9 @@ def test_implicit_gradient_under_vmap(implicit_case):
     l1s = _real([0.45, 0.5, 0.55])
     values, grads = jax.jit(jax.vmap(jax.value_and_grad(final_tracking)))(l1s)
     single = [value_and_grad((x,) + IMPLICIT_PARAMS[1:]) for x in l1s]
-    np.testing.assert_allclose(values, [float(v) for (v, _), _ in single], rtol=1e-12)
+    # Batched and single solves round differently, and the iterative inner solve settles
+    # on its optimum to ~1e-12 either way: equal to 1e-10, not to the last bit.
+    np.testing.assert_allclose(values, [float(v) for (v, _), _ in single], rtol=1e-10)
     np.testing.assert_allclose(grads, [float(g[0]) for _, g in single], rtol=1e-9)
     assert np.unique(np.round(np.asarray(grads), 6)).size == 3  # three different gradients
 
