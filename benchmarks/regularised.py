@@ -48,9 +48,10 @@ def run_case(k: int, rho: float, samples: int, repeats: int) -> list[dict]:
     sim = trajrep.paper.Simulation(k, sim.title, problem, sim.gamma)
     solvers = {
         "multiple-shoot": trajrep.MultipleShooting(max_steps=300),
+        "ms-exact": trajrep.MultipleShooting(hessian="exact", max_steps=300),
         "ms-gauss-newton": trajrep.MultipleShooting(hessian="gauss-newton", max_steps=300),
         "lm": trajrep.LevenbergMarquardt(max_steps=300),
-        "lm-cg": trajrep.LevenbergMarquardt(max_steps=300, linear_solver="cg"),
+        "lm-cg": trajrep.LevenbergMarquardt(max_steps=300, linear_solver="cg"),  # session 1's
         "lbfgs": trajrep.OptaxMinimiser(max_steps=5000),
         "theta-flow": sim.solver(),
     }

@@ -175,9 +175,11 @@ def test_riccati_needs_a_sampled_control():
 @pytest.fixture(scope="module")
 def multiple_shooting(sim1_regularised):
     problem = sim1_regularised[0]
-    exact = trajrep.solve(problem, trajrep.MultipleShooting(max_steps=100))
-    gn = trajrep.solve(problem, trajrep.MultipleShooting(hessian="gauss-newton", max_steps=200))
-    return exact, gn
+    solves = {
+        h: trajrep.solve(problem, trajrep.MultipleShooting(hessian=h, max_steps=200))
+        for h in ["exact", "gauss-newton", "auto"]
+    }
+    return solves["exact"], solves["gauss-newton"], solves["auto"]
 
 
 def test_multiple_shooting_reaches_the_single_shooting_optimum(sim1_regularised, multiple_shooting):
@@ -194,5 +196,6 @@ def test_multiple_shooting_reaches_the_single_shooting_optimum(sim1_regularised,
 
 
 def test_exact_hessian_needs_fewer_iterations_than_gauss_newton(multiple_shooting):
-    exact, gn = multiple_shooting
+    exact, gn, auto = multiple_shooting
     assert int(exact.num_steps) + int(exact.num_rejected) < int(gn.num_steps)
+    assert int(auto.num_steps) + int(auto.num_rejected) < int(gn.num_steps)
