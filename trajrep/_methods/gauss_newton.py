@@ -63,6 +63,27 @@ def _vdot(a, b):
     return jnp.sum(a * b)
 
 
+def damping_update(good, ratio, mu, factor, damping, scale):
+    """Nielsen's update of the LM parameter ``mu`` (and its growth factor) after a trial step.
+
+    An accepted step shrinks ``mu`` by a factor in [1/3, 1) set by the gain ratio
+    (to 0, plain Gauss-Newton, when ``damping`` is 0 and the model is good); a
+    rejected one grows it by ``factor``, which doubles on every rejection in a row.
+    """
+    shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+    mu_good = jnp.where((damping == 0.0) & (ratio > 0.75), 0.0, mu * shrink)
+    mu_bad = jnp.where(mu > 0, mu * factor, 1e-3 * scale)
+    return jnp.where(good, mu_good, mu_bad), jnp.where(good, 2.0, 2.0 * factor)
+
+
+def iteration_status(converged, finite, saturated, out_of_steps):
+    """The loop's status code: converged, else diverged, saturated, out of steps or running."""
+    status = jnp.where(out_of_steps, Status.MAX_STEPS, _RUNNING)
+    status = jnp.where(saturated, Status.SATURATED, status)
+    status = jnp.where(~finite, Status.DIVERGED, status)
+    return jnp.where(converged, Status.CONVERGED, status).astype(jnp.int32)
+
+
 class RiccatiModel(eqx.Module):
     """The Gauss-Newton model at ``p`` in the form :func:`solve_lq` takes (sampled control).
 
@@ -383,12 +404,7 @@ class GaussNewton(AbstractSolver):
             # A gradient test at the current p means that no step is needed.
             done = (gnorm <= self.gtol * gnorm0) | (f <= self.target_atol)
             good = jnp.isfinite(f_new) & (pred > 0) & (ratio > self.accept) & ~done
-            # Nielsen's update; mu = 0 (Gauss-Newton) stays 0 while the model is good.
-            shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
-            mu_good = jnp.where((self.damping == 0.0) & (ratio > 0.75), 0.0, mu * shrink)
-            mu_bad = jnp.where(mu > 0, mu * nu, 1e-3 * scale)
-            mu_next = jnp.where(good, mu_good, mu_bad)
-            nu_next = jnp.where(good, 2.0, 2.0 * nu)
+            mu_next, nu_next = damping_update(good, ratio, mu, nu, self.damping, scale)
             p_next = jnp.where(good, p_new, p)
             f_next = jnp.where(good, f_new, f)
             acc_next = acc + good.astype(jnp.int32)
@@ -400,19 +416,12 @@ class GaussNewton(AbstractSolver):
             converged = done | (good & (f - f_new <= self.ftol * f))
             converged = converged | (good & (step <= self.xtol * (size + self.xtol)))
             converged = converged | (f_next <= self.target_atol)
-            status = jnp.where(
+            status = iteration_status(
                 converged,
-                Status.CONVERGED,
-                jnp.where(
-                    ~jnp.isfinite(gnorm),
-                    Status.DIVERGED,
-                    jnp.where(
-                        mu_next > self.max_damping * scale,
-                        Status.SATURATED,
-                        jnp.where(k_next >= self.max_steps, Status.MAX_STEPS, _RUNNING),
-                    ),
-                ),
-            ).astype(jnp.int32)
+                jnp.isfinite(gnorm),
+                mu_next > self.max_damping * scale,
+                k_next >= self.max_steps,
+            )
             return (
                 p_next,
                 f_next,

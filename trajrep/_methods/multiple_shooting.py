@@ -47,7 +47,13 @@ from .._problem import Problem
 from .._riccati import solve_lq
 from .._solution import Solution, Status
 from .._task import ScalarTaskMap
-from .gauss_newton import model_curvature, penalty_blocks, riccati_model
+from .gauss_newton import (
+    damping_update,
+    iteration_status,
+    model_curvature,
+    penalty_blocks,
+    riccati_model,
+)
 
 _RUNNING = -1
 
@@ -274,11 +280,7 @@ class MultipleShooting(AbstractSolver):
             f_new = jnp.where(use_r, f_r, f_l)
             d_new = jnp.where(use_r, d_r, d_l)
             ratio = jnp.where(f_type, (f - f_new) / jnp.where(pred > 0, pred, 1.0), 1.0)
-            shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
-            mu_good = jnp.where((self.damping == 0.0) & (ratio > 0.75), 0.0, mu * shrink)
-            mu_bad = jnp.where(mu > 0, mu * fac, 1e-3 * scale)
-            mu_next = jnp.where(good, mu_good, mu_bad)
-            fac_next = jnp.where(good, 2.0, 2.0 * fac)
+            mu_next, fac_next = damping_update(good, ratio, mu, fac, self.damping, scale)
             # An accepted h-type step enters the current point into the filter.
             grow = good & ~f_type
             filt_t = jnp.where(grow, filt_t.at[k + 1].set(theta), filt_t)
@@ -297,19 +299,12 @@ class MultipleShooting(AbstractSolver):
             size = jnp.sqrt(_vdot(U, mass[:, None] * U) + _vdot(S, S))
             small = (jnp.abs(f - f_new) <= self.ftol * f) | (step <= self.xtol * (size + self.xtol))
             converged = good & small & feasible
-            status = jnp.where(
+            status = iteration_status(
                 converged,
-                Status.CONVERGED,
-                jnp.where(
-                    ~jnp.isfinite(f_next),
-                    Status.DIVERGED,
-                    jnp.where(
-                        mu_next > self.max_damping * scale,
-                        Status.SATURATED,
-                        jnp.where(k_next >= self.max_steps, Status.MAX_STEPS, _RUNNING),
-                    ),
-                ),
-            ).astype(jnp.int32)
+                jnp.isfinite(f_next),
+                mu_next > self.max_damping * scale,
+                k_next >= self.max_steps,
+            )
             # "auto": Gauss-Newton while it contracts fast, Newton once it slows down.
             newton_next = jnp.asarray(self.hessian == "exact")
             if self.hessian == "auto":
