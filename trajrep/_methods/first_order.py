@@ -20,13 +20,11 @@ import optax
 from jaxtyping import Array
 
 from .._base import AbstractSolver
-from .._flow import build_solution
 from .._integrate import RK4, AbstractIntegrator
-from .._jacobian import linearise
 from .._problem import Problem
 from .._solution import Solution, Status
-
-_RUNNING = -1
+from ._loop import RUNNING as _RUNNING
+from ._loop import loop_solution
 
 
 def _objective(problem: Problem, integrator: AbstractIntegrator):
@@ -136,20 +134,18 @@ class OptaxMinimiser(AbstractSolver):
         init = (z0, opt.init(z0), value0, jnp.asarray(0, jnp.int32), hist_t, hist_e, status0)
         z, state, _, k, hist_t, hist_e, status = jax.lax.while_loop(cond, body, init)
         p = z / root
-        lin = linearise(problem, self.integrator, p)
         # One gradient per iteration plus the line-search trials (not counted separately).
-        return build_solution(
+        return loop_solution(
             problem,
+            self.integrator,
             p,
-            lin,
-            theta=hist_t,
-            error_history=hist_e,
-            error_initial=jnp.reshape(value0, (1,)),
-            theta_final=k.astype(dtype),
+            value0=value0,
+            iterations=k,
+            accepted=k,
+            evaluations=k + 2,
+            history_iterations=hist_t,
+            history_values=hist_e,
             status=status,
-            num_steps=k,
-            num_rejected=jnp.asarray(0, jnp.int32),
-            num_evaluations=k + 2,
         )
 
 

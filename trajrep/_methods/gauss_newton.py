@@ -37,15 +37,14 @@ from jaxtyping import Array
 
 from .._base import AbstractSolver
 from .._control import SampledControl
-from .._flow import build_solution
 from .._integrate import RK4, AbstractIntegrator, stage_gradients
-from .._jacobian import linearise
 from .._problem import Problem
 from .._riccati import linear_response, solve_lq
 from .._solution import Solution, Status
 from .._task import ScalarTaskMap
-
-_RUNNING = -1
+from ._loop import RUNNING as _RUNNING
+from ._loop import damping_update, iteration_status, loop_solution
+from ._loop import vdot as _vdot
 
 
 def residuals(problem: Problem, p: Array, integrator: AbstractIntegrator | None = None) -> Array:
@@ -57,31 +56,6 @@ def residuals(problem: Problem, p: Array, integrator: AbstractIntegrator | None 
     w = jax.vmap(lambda t: task.weight(t, r))(grid.ts)
     res = jax.vmap(task.residual)(grid.ts, ys)
     return jnp.sqrt(grid.trapezoid_weights[:, None] * w) * res
-
-
-def _vdot(a, b):
-    return jnp.sum(a * b)
-
-
-def damping_update(good, ratio, mu, factor, damping, scale):
-    """Nielsen's update of the LM parameter ``mu`` (and its growth factor) after a trial step.
-
-    An accepted step shrinks ``mu`` by a factor in [1/3, 1) set by the gain ratio
-    (to 0, plain Gauss-Newton, when ``damping`` is 0 and the model is good); a
-    rejected one grows it by ``factor``, which doubles on every rejection in a row.
-    """
-    shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
-    mu_good = jnp.where((damping == 0.0) & (ratio > 0.75), 0.0, mu * shrink)
-    mu_bad = jnp.where(mu > 0, mu * factor, 1e-3 * scale)
-    return jnp.where(good, mu_good, mu_bad), jnp.where(good, 2.0, 2.0 * factor)
-
-
-def iteration_status(converged, finite, saturated, out_of_steps):
-    """The loop's status code: converged, else diverged, saturated, out of steps or running."""
-    status = jnp.where(out_of_steps, Status.MAX_STEPS, _RUNNING)
-    status = jnp.where(saturated, Status.SATURATED, status)
-    status = jnp.where(~finite, Status.DIVERGED, status)
-    return jnp.where(converged, Status.CONVERGED, status).astype(jnp.int32)
 
 
 class RiccatiModel(eqx.Module):
@@ -436,19 +410,17 @@ class GaussNewton(AbstractSolver):
             )
 
         p, f, mu, nu, k, acc, evals, hist_t, hist_e, status = jax.lax.while_loop(cond, body, init)
-        lin = linearise(problem, self.integrator, p)
-        return build_solution(
+        return loop_solution(
             problem,
+            self.integrator,
             p,
-            lin,
-            theta=hist_t,
-            error_history=hist_e,
-            error_initial=jnp.reshape(f0, (1,)),
-            theta_final=k.astype(dtype),
+            value0=f0,
+            iterations=k,
+            accepted=acc,
+            evaluations=evals,
+            history_iterations=hist_t,
+            history_values=hist_e,
             status=status,
-            num_steps=acc,
-            num_rejected=k - acc,
-            num_evaluations=evals,
         )
 
 

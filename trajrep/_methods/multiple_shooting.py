@@ -40,26 +40,15 @@ from jaxtyping import Array
 
 from .._base import AbstractSolver
 from .._control import SampledControl
-from .._flow import build_solution
 from .._integrate import RK4, _rk4_step
-from .._jacobian import linearise
 from .._problem import Problem
 from .._riccati import solve_lq
 from .._solution import Solution, Status
 from .._task import ScalarTaskMap
-from .gauss_newton import (
-    damping_update,
-    iteration_status,
-    model_curvature,
-    penalty_blocks,
-    riccati_model,
-)
-
-_RUNNING = -1
-
-
-def _vdot(a, b):
-    return jnp.sum(a * b)
+from ._loop import RUNNING as _RUNNING
+from ._loop import damping_update, iteration_status, loop_solution
+from ._loop import vdot as _vdot
+from .gauss_newton import model_curvature, penalty_blocks, riccati_model
 
 
 class MultipleShooting(AbstractSolver):
@@ -332,17 +321,15 @@ class MultipleShooting(AbstractSolver):
 
         out = jax.lax.while_loop(cond, body, init)
         U, k, acc, evals, hist_t, hist_e, status = (out[i] for i in (1, 9, 10, 11, 12, 13, 16))
-        lin = linearise(problem, self.integrator, U)
-        return build_solution(
+        return loop_solution(
             problem,
+            self.integrator,
             U,
-            lin,
-            theta=hist_t,
-            error_history=hist_e,
-            error_initial=jnp.reshape(f0, (1,)),
-            theta_final=k.astype(dtype),
+            value0=f0,
+            iterations=k,
+            accepted=acc,
+            evaluations=evals,
+            history_iterations=hist_t,
+            history_values=hist_e,
             status=status,
-            num_steps=acc,
-            num_rejected=k - acc,
-            num_evaluations=evals,
         )
