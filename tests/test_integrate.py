@@ -61,6 +61,31 @@ def test_structured_adjoint_equals_autodiff(case):
         assert np.max(np.abs(J_s - J_m)) <= 1e-12 * np.max(np.abs(J_a))
 
 
+def test_step_jacobians_from_stage_states_equal_jacobian_of_the_step(case):
+    """The tangent map at the rollout's stage states is the RK4 step's Jacobian: against
+    ``jax.jacfwd`` of the whole step (stage states recomputed), with and without the
+    stages passed in, and the stage rollout's states equal the plain rollout's."""
+    _, problem, p = case
+    if not isinstance(problem.control, trajrep.SampledControl):
+        pytest.skip("stage controls of a parametric control: covered by the J tests")
+    from trajrep._integrate import _rk4_step, _stage_controls
+
+    integ = trajrep.RK4()
+    states, stages = jax.jit(lambda p_: integ.rollout_stages(problem, p_))(p)
+    plain = jax.jit(lambda p_: integ.rollout(problem, p_))(p)
+    np.testing.assert_allclose(states, plain, rtol=1e-13, atol=1e-13)  # fused differently
+    np.testing.assert_array_equal(stages[:, 0], states[:-1])
+    a = _stage_controls(problem, p)
+    step = jax.tree_util.Partial(_rk4_step, problem.system, problem.grid.step)
+    Fq_ref, Fa_ref = jax.vmap(jax.jacfwd(step, argnums=(0, 1)))(states[:-1], a)
+    scale = max(np.max(np.abs(Fq_ref)), np.max(np.abs(Fa_ref)))
+    for mode in ("fwd", "rev"):
+        for given in (stages, None):
+            Fq, Fa = trajrep.RK4(jacobian=mode).step_jacobians(problem, states, a, given)
+            assert np.max(np.abs(Fq - Fq_ref)) <= 1e-14 * scale
+            assert np.max(np.abs(Fa - Fa_ref)) <= 1e-14 * scale
+
+
 def test_scan_and_diffrax_kinds_agree(case):
     """Same scheme (classical RK4) on the same grid: the kinds agree on e_T and alpha to 1e-10."""
     _, problem, p = case

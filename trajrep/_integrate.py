@@ -5,14 +5,24 @@ the errors ``e_T`` (trapezoid sums of the task integrand, (6)), and gives the
 Jacobian ``J = de_T/dp`` (shape ``(s, *p.shape)``) of that *discrete* error.
 
 * :class:`RK4` (default): classical RK4 on the sample grid by ``lax.scan``,
-  with a structured discrete adjoint: per-step Jacobians by a vmapped
-  ``jax.jacfwd``, then one small reverse linear scan (the discrete costate
-  recursion ``lambda_k = dl_k/dq_k + F_k^T lambda_{k+1}``, the counterpart of
+  with a structured discrete adjoint: the rollout also returns the four stage
+  states of every step, the per-step Jacobians are the tangent map of the
+  step at those stage states (all steps at once, vectorised), then one small
+  reverse linear scan (the discrete costate recursion
+  ``lambda_k = dl_k/dq_k + F_k^T lambda_{k+1}``, the counterpart of
   ``lambda' = -A^T lambda - C^T W (y - y_d)``). It is the exact derivative of
   the discrete error, like ``jax.vjp`` through the scan, and several times
   cheaper.
 * :class:`DiffraxIntegrator`: any diffrax solver, fixed-step on the grid or
   adaptive; the Jacobian comes from ``jax.vjp`` through ``diffrax.diffeqsolve``.
+
+Why the scans are shaped as they are (XLA:CPU, measured): a ``while`` loop
+whose body touches less than ~1 KB per iteration is compiled into one
+function (``SmallWhileLoopHoistingPass``); a bigger body runs op by op, each
+op a separately dispatched kernel per iteration, 5-10x slower. Both scans
+here stay small (the rollout writes one stacked row per step, the costate
+reads one step Jacobian); ``jax.vjp`` through the RK4 scan does not, which
+is most of why ``adjoint="autodiff"`` is slower.
 """
 
 from __future__ import annotations
@@ -76,6 +86,40 @@ def _rk4_step(system, h, q, a):
     return q + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
+def _rk4_step_stages(system, h, q, a):
+    """One RK4 step and its stage states: ``(q_next, (z2, z3, z4))`` (``z1 = q``)."""
+    k1 = system.vector_field(q, a[0])
+    z2 = q + 0.5 * h * k1
+    k2 = system.vector_field(z2, a[1])
+    z3 = q + 0.5 * h * k2
+    k3 = system.vector_field(z3, a[1])
+    z4 = q + h * k3
+    k4 = system.vector_field(z4, a[2])
+    return q + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), (z2, z3, z4)
+
+
+def _rk4_tangent(system, h, z, a, dq, da):
+    """The RK4 step's tangent map at known stage states ``z`` (4, n).
+
+    ``d q_{k+1} = dq + h/6 (dk1 + 2 dk2 + 2 dk3 + dk4)`` with
+    ``dk_i = A_i dz_i + B_i du_i`` by ``jax.jvp`` of the vector field at ``z_i``:
+    linear in ``(dq, da)``, so its Jacobian is the step Jacobian, and the
+    stage states are not recomputed: with the stages from the rollout a
+    θ-step is 7-19 % faster than ``jax.jacfwd`` of the whole step (N = 1000,
+    CPU, both paper systems, K1 and K2).
+    """
+
+    def dk(i, dz, du):
+        u = a[(0, 1, 1, 2)[i]]
+        return jax.jvp(system.vector_field, (z[i], u), (dz, du))[1]
+
+    dk1 = dk(0, dq, da[0])
+    dk2 = dk(1, dq + 0.5 * h * dk1, da[1])
+    dk3 = dk(2, dq + 0.5 * h * dk2, da[1])
+    dk4 = dk(3, dq + h * dk3, da[2])
+    return dq + (h / 6.0) * (dk1 + 2.0 * dk2 + 2.0 * dk3 + dk4)
+
+
 class RK4(AbstractIntegrator):
     """Classical RK4 on the sample grid (``lax.scan``), exact discrete adjoint.
 
@@ -110,22 +154,47 @@ class RK4(AbstractIntegrator):
         _, qs = jax.lax.scan(body, problem.q0, _stage_controls(problem, p))
         return jnp.concatenate([problem.q0[None], qs], axis=0)
 
-    def step_jacobians(self, problem: Problem, states: Array, a: Array) -> tuple[Array, Array]:
+    def rollout_stages(self, problem: Problem, p: Array) -> tuple[Array, Array]:
+        """States at the nodes ``(N + 1, n)`` and every step's stage states ``(N, 4, n)``."""
+        system, h = problem.system, problem.grid.step
+
+        def body(q, a):
+            q_next, (z2, z3, z4) = _rk4_step_stages(system, h, q, a)
+            # One stacked row per step keeps the loop body small (see the module docstring).
+            return q_next, jnp.stack([q_next, z2, z3, z4])
+
+        _, rows = jax.lax.scan(body, problem.q0, _stage_controls(problem, p))
+        states = jnp.concatenate([problem.q0[None], rows[:, 0]], axis=0)
+        return states, jnp.concatenate([states[:-1, None], rows[:, 1:]], axis=1)
+
+    def step_jacobians(
+        self, problem: Problem, states: Array, a: Array, stages: Array | None = None
+    ) -> tuple[Array, Array]:
         """Jacobians of the RK4 step at every interval, all at once.
 
         Returns ``dq_{k+1}/dq_k`` ``(N, n, n)`` and ``dq_{k+1}/da_k``
         ``(N, n, 3, m)`` with ``a_k = (u_k, u_{k+1/2}, u_{k+1})`` (the step's
-        stage controls) at the states ``states[:N]``.
+        stage controls) at the states ``states[:N]``. ``stages`` (``(N, 4, n)``,
+        from :meth:`rollout_stages`) saves recomputing the stage states.
         """
-        system = problem.system
-        step = jax.tree_util.Partial(_rk4_step, system, problem.grid.step)
+        system, h = problem.system, problem.grid.step
+        if stages is None:
+            _, (z2, z3, z4) = jax.vmap(lambda q, a_: _rk4_step_stages(system, h, q, a_))(
+                states[: a.shape[0]], a
+            )
+            stages = jnp.stack([states[: a.shape[0]], z2, z3, z4], axis=1)
         # Forward mode needs n + 3m tangents, reverse mode n cotangents but a
         # costlier pass. Measured (N = 1000, CPU): reverse wins slightly on the
         # unicycle (3m = 2n), forward wins by ~1.5x on the RR̄ arm (3m < 2n).
         n, m = system.state_dim, system.control_dim
         mode = self.jacobian if self.jacobian != "auto" else ("rev" if 3 * m >= 2 * n else "fwd")
         jac = jax.jacrev if mode == "rev" else jax.jacfwd
-        return jax.vmap(jac(step, argnums=(0, 1)))(states[: a.shape[0]], a)
+
+        def one(z, a_k):
+            tangent = jax.tree_util.Partial(_rk4_tangent, system, h, z, a_k)
+            return jac(tangent, argnums=(0, 1))(jnp.zeros_like(z[0]), jnp.zeros_like(a_k))
+
+        return jax.vmap(one)(stages, a)
 
     def errors_and_jacobian(self, problem, p):
         if self.adjoint != "structured":
@@ -133,8 +202,8 @@ class RK4(AbstractIntegrator):
         system, task, grid = problem.system, problem.task, problem.grid
         (nodes, mids), pullback = jax.vjp(lambda p_: problem.control.stage_values(p_, grid), p)
         a = jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
-        states = self.rollout(problem, p)
-        Fq, Fa = self.step_jacobians(problem, states, a)
+        states, stages = self.rollout_stages(problem, p)
+        Fq, Fa = self.step_jacobians(problem, states, a, stages)
 
         def errors_of_states(qs):
             ys = jax.vmap(system.output)(qs)
