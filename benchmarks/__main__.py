@@ -3,7 +3,9 @@
 Prints (a) the θ-step time of every trajrep integrator kind against N, and
 per problem under ``jax.vmap``; (b) the paper-style SciPy baseline step and the
 paper's reported 4 s, with the ratio to trajrep's default step at N = 1000 and
-the baseline-vs-trajrep α check; (c) time to solution on the paper's three
+the baseline-vs-trajrep α check; (b') the θ-step at N = 1000 in a child process
+with XLA:CPU's small-loop threshold raised (``benchmarks/xla_loops.py``), with
+its ratio to the same baseline; (c) time to solution on the paper's three
 simulations for the θ-flow, optax L-BFGS and CasADi + IPOPT.
 """
 
@@ -20,7 +22,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from . import casadi_peer, solution, steps  # noqa: E402
+from . import casadi_peer, solution, steps, xla_loops  # noqa: E402
 
 FULL = dict(
     samples=[250, 500, 1000, 2000, 4000],
@@ -30,7 +32,7 @@ FULL = dict(
     other_tasks=["K1", "K2"],
     batches=[1, 8, 64, 256],
     repeats=15,
-    baseline_repeats=7,
+    baseline_repeats=25,
     solution_samples=1000,
 )
 QUICK = dict(
@@ -41,7 +43,7 @@ QUICK = dict(
     other_tasks=["K1"],
     batches=[1, 8, 64],
     repeats=7,
-    baseline_repeats=3,
+    baseline_repeats=15,
     solution_samples=1000,
 )
 SYSTEMS = ["rrbar", "unicycle"]
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", metavar="FILE", help="write all rows as JSON")
     parser.add_argument("--plot", metavar="FILE", help="log-log plot of step time against N")
     parser.add_argument(
-        "--skip", nargs="*", default=[], choices=["steps", "vmap", "baseline", "solution"]
+        "--skip", nargs="*", default=[], choices=["steps", "vmap", "baseline", "xla", "solution"]
     )
     parser.add_argument("--baseline-rtol", type=float, default=1e-6)
     parser.add_argument("--baseline-atol", type=float, default=1e-9)
@@ -126,6 +128,21 @@ def main(argv: list[str] | None = None) -> int:
                     f"{r['alpha_rel_diff']:.2e} (interior), {r['alpha_rel_diff_ends']:.2e} "
                     "(end nodes, first order: lumped mass)"
                 )
+    if "xla" not in args.skip:
+        print(
+            f"\n(b') θ-step with XLA:CPU's small-loop threshold raised (child process, "
+            f"XLA_FLAGS={xla_loops.FLAG}), K1, N = {REF_N}"
+        )
+        tuned = xla_loops.rows(REF_N, SYSTEMS, cfg["repeats"])
+        base = {r["system"]: r["median_s"] for r in rows if r.get("kind") == "baseline"}
+        for r in tuned:
+            if r["system"] in base:
+                r["ratio_baseline_to_this"] = base[r["system"]] / r["median_s"]
+                print(
+                    f"  {r['system']:<9} scipy-baseline  / {r['method']} (threshold raised) "
+                    f"= {r['ratio_baseline_to_this']:6.1f}x"
+                )
+        rows += tuned
     if "solution" not in args.skip:
         n = cfg["solution_samples"]
         print(f"\n(c) time to solution, N = {n} (accurate error: RK4 on a 32x finer grid)")

@@ -14,17 +14,32 @@ def _stats(samples: list[float]) -> dict:
     return {"median_s": float(med), "iqr_s": float(q3 - q1), "repeats": len(samples)}
 
 
+def loops_hoisted(compiled_text: str) -> list[int]:
+    """``[loops compiled into one function, all while loops]`` of a compiled XLA:CPU program.
+
+    XLA:CPU outlines a ``while`` loop whose body touches < ~1 KB per iteration
+    into a call tagged ``xla_cpu_small_call`` and compiles it as one function;
+    the others run op by op (see ``benchmarks/xla_loops.py``).
+    """
+    return [compiled_text.count('xla_cpu_small_call="true"'), compiled_text.count(" while(")]
+
+
 def time_jax(fn: Callable, *args, repeats: int = 15, min_sample_s: float = 0.02) -> dict:
     """Time ``jax.jit(fn)(*args)``: compile time, then the median over repeats.
 
     Tracing, lowering and compilation are timed apart (``compile_s``). After two
     warm-up calls each sample runs the compiled function ``inner`` times in a
     row and records the mean, so that sub-millisecond calls are not lost in
-    timer noise; every call is waited for with ``jax.block_until_ready``.
+    timer noise; every call is waited for with ``jax.block_until_ready``. The
+    result also has ``loops_hoisted`` (:func:`loops_hoisted`).
     """
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
+    try:
+        hoisted = loops_hoisted(compiled.as_text())
+    except Exception:  # as_text is not available on every backend
+        hoisted = None
     for _ in range(2):
         jax.block_until_ready(compiled(*args))
     t0 = time.perf_counter()
@@ -38,7 +53,7 @@ def time_jax(fn: Callable, *args, repeats: int = 15, min_sample_s: float = 0.02)
             out = compiled(*args)
         jax.block_until_ready(out)
         samples.append((time.perf_counter() - t0) / inner)
-    return {**_stats(samples), "compile_s": compile_s, "inner": inner}
+    return {**_stats(samples), "compile_s": compile_s, "inner": inner, "loops_hoisted": hoisted}
 
 
 def time_python(fn: Callable, *args, repeats: int = 5, warmup: int = 1) -> dict:

@@ -189,6 +189,8 @@ def loglog_slope(rows: list[dict], system: str, task: str, method: str, n_min: i
 
 def _fmt(row: dict) -> str:
     extra = f"  compile {row['compile_s']:.2f} s" if "compile_s" in row else ""
+    if row.get("loops_hoisted"):
+        extra += "  loops in one function {}/{}".format(*row["loops_hoisted"])
     return (
         f"  {row['system']:<9} {row['task']} {row['method']:<15} N={row['samples']!s:<5} "
         f"batch={row['batch']:<4} {row['median_s'] * 1e3:9.3f} ms{extra}"
