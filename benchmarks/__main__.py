@@ -119,7 +119,16 @@ def main(argv: list[str] | None = None) -> int:
         rows += base
         for r in base:
             ratio = r.get("ratio_to_trajrep")
-            if ratio is not None:
+            if ratio is None:
+                continue
+            if r["method"] == "scipy-baseline":
+                print(
+                    f"  {r['system']:<9} {r['method']:<15} / trajrep RK4 step = {ratio:8.1f}x"
+                    f"  (paired medians, timed in alternation; trajrep "
+                    f"{r['trajrep_interleaved_median_s'] * 1e3:.3f} ms, ratio IQR "
+                    f"{r['ratio_iqr']:.1f})"
+                )
+            else:
                 print(f"  {r['system']:<9} {r['method']:<15} / trajrep RK4 step = {ratio:8.1f}x")
         for r in base:
             if "alpha_rel_diff" in r:
@@ -133,16 +142,9 @@ def main(argv: list[str] | None = None) -> int:
             f"\n(b') θ-step with XLA:CPU's small-loop threshold raised (child process, "
             f"XLA_FLAGS={xla_loops.FLAG}), K1, N = {REF_N}"
         )
-        tuned = xla_loops.rows(REF_N, SYSTEMS, cfg["repeats"])
-        base = {r["system"]: r["median_s"] for r in rows if r.get("kind") == "baseline"}
-        for r in tuned:
-            if r["system"] in base:
-                r["ratio_baseline_to_this"] = base[r["system"]] / r["median_s"]
-                print(
-                    f"  {r['system']:<9} scipy-baseline  / {r['method']} (threshold raised) "
-                    f"= {r['ratio_baseline_to_this']:6.1f}x"
-                )
-        rows += tuned
+        rows += xla_loops.rows(
+            REF_N, SYSTEMS, cfg["baseline_repeats"], args.baseline_rtol, args.baseline_atol
+        )
     if "solution" not in args.skip:
         n = cfg["solution_samples"]
         print(f"\n(c) time to solution, N = {n} (accurate error: RK4 on a 32x finer grid)")

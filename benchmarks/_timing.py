@@ -56,13 +56,32 @@ def time_jax(fn: Callable, *args, repeats: int = 15, min_sample_s: float = 0.02)
     return {**_stats(samples), "compile_s": compile_s, "inner": inner, "loops_hoisted": hoisted}
 
 
-def time_python(fn: Callable, *args, repeats: int = 5, warmup: int = 1) -> dict:
-    """Time a plain Python call (the SciPy baseline): median and IQR over repeats."""
-    for _ in range(warmup):
-        fn(*args)
-    samples = []
+def time_interleaved(
+    jax_fn: Callable, jax_args: tuple, py_fn: Callable, py_args: tuple, repeats: int = 15
+) -> dict:
+    """Time a jitted function and a plain Python call in alternation.
+
+    Each repeat times one Python call and one block of compiled calls (as in
+    :func:`time_jax`, >= 20 ms), back to back, so both see the same state of a
+    shared machine; ``ratio`` is the median over repeats of the paired ratios
+    python / jax, robust to drift that would bias a ratio of separate runs.
+    """
+    compiled = jax.jit(jax_fn).lower(*jax_args).compile()
+    for _ in range(2):
+        jax.block_until_ready(compiled(*jax_args))
+    py_fn(*py_args)
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*jax_args))
+    inner = max(1, int(0.02 / max(time.perf_counter() - t0, 1e-7)))
+    jax_s, py_s = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        fn(*args)
-        samples.append(time.perf_counter() - t0)
-    return _stats(samples)
+        py_fn(*py_args)
+        py_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            out = compiled(*jax_args)
+        jax.block_until_ready(out)
+        jax_s.append((time.perf_counter() - t0) / inner)
+    ratios = np.asarray(py_s) / np.asarray(jax_s)
+    return {"jax": _stats(jax_s), "python": _stats(py_s), "ratio": _stats(list(ratios))}

@@ -16,7 +16,7 @@ import numpy as np
 import trajrep
 
 from . import scipy_baseline
-from ._timing import time_jax, time_python
+from ._timing import time_interleaved, time_jax
 
 # (system, task) -> the paper simulation it comes from. RR̄ with K2 is Simulation 1
 # with the vector task map (the paper only runs K1 on it).
@@ -145,7 +145,12 @@ def baseline_rows(
         def run(*a):
             return scipy_baseline.paper_step(*a, rtol=rtol, atol=atol)
 
-        t = time_python(run, *args, repeats=repeats)
+        # Interleaved with trajrep's default step, so that the ratio compares the two
+        # at the same state of the (shared) machine.
+        inter = time_interleaved(
+            theta_step(problem, trajrep.RK4(), gamma), (problem.u0,), run, args, repeats=repeats
+        )
+        t = inter["python"]
         ref = run(*args)
         ours = np.asarray(trajrep.linearise(problem, trajrep.RK4(), p).alpha).transpose(1, 2, 0)
         diff = ours - ref.alpha
@@ -154,20 +159,22 @@ def baseline_rows(
         row = dict(kind="baseline", system=system, task="K1", method="scipy-baseline")
         row.update(samples=samples, batch=1)
         row.update(t, rtol=rtol, atol=atol, alpha_rel_diff=interior, alpha_rel_diff_ends=ends)
+        row["trajrep_interleaved_median_s"] = inter["jax"]["median_s"]
+        row["ratio_to_trajrep"] = inter["ratio"]["median_s"]
+        row["ratio_iqr"] = inter["ratio"]["iqr_s"]
         ours_t = [
             r
             for r in default_rows
             if (r["system"], r["task"], r["method"], r["samples"]) == (system, "K1", "RK4", samples)
         ]
-        if ours_t:
-            row["ratio_to_trajrep"] = t["median_s"] / ours_t[0]["median_s"]
+        if ours_t:  # the same ratio against section (a)'s separate timing, for reference
+            row["ratio_to_trajrep_section_a"] = t["median_s"] / ours_t[0]["median_s"]
         rows.append(row)
         log(_fmt(row))
         paper = dict(kind="reference", system=system, task="K1", method="paper-matlab")
         paper.update(samples=None, batch=1)
         paper.update(median_s=PAPER_MATLAB_STEP_S, iqr_s=None, reference=True)
-        if ours_t:
-            paper["ratio_to_trajrep"] = PAPER_MATLAB_STEP_S / ours_t[0]["median_s"]
+        paper["ratio_to_trajrep"] = PAPER_MATLAB_STEP_S / inter["jax"]["median_s"]
         rows.append(paper)
     return rows
 
