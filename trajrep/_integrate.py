@@ -124,9 +124,13 @@ class RK4(AbstractIntegrator):
     """Classical RK4 on the sample grid (``lax.scan``), exact discrete adjoint.
 
     Attributes:
-        adjoint: how ``J`` is computed. ``"structured"`` (default, fastest):
-            per-step Jacobians by vmapped ``jax.jacfwd`` and a reverse linear
-            scan. ``"autodiff"``: ``jax.vjp`` through the scan.
+        adjoint: how ``J`` is computed. ``"structured"`` (default, fastest
+            under XLA's default flags): the step Jacobians at the rollout's
+            stage states, all steps at once, and a reverse linear scan.
+            ``"autodiff"``: ``jax.vjp`` through the scan; on CPU the fastest
+            kind once ``XLA_FLAGS`` raises
+            ``xla_cpu_small_while_loop_byte_threshold`` (see the module
+            docstring), several times slower without.
             ``"checkpoint"``: the same with ``jax.checkpoint`` on the step.
             All three give the same numbers up to rounding.
         jacobian: how the structured adjoint forms the per-step Jacobians:
