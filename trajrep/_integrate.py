@@ -77,17 +77,11 @@ def _stage_controls(problem: Problem, p: Array) -> Array:
     return jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
 
 
-def _rk4_step(system, h, q, a):
-    u0, um, u1 = a[0], a[1], a[2]
-    k1 = system.vector_field(q, u0)
-    k2 = system.vector_field(q + 0.5 * h * k1, um)
-    k3 = system.vector_field(q + 0.5 * h * k2, um)
-    k4 = system.vector_field(q + h * k3, u1)
-    return q + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-
 def _rk4_step_stages(system, h, q, a):
-    """One RK4 step and its stage states: ``(q_next, (z2, z3, z4))`` (``z1 = q``)."""
+    """One RK4 step and its stage states: ``(q_next, (z2, z3, z4))`` (``z1 = q``).
+
+    ``a = (u_k, u_{k+1/2}, u_{k+1})``, the step's stage controls.
+    """
     k1 = system.vector_field(q, a[0])
     z2 = q + 0.5 * h * k1
     k2 = system.vector_field(z2, a[1])
@@ -96,6 +90,11 @@ def _rk4_step_stages(system, h, q, a):
     z4 = q + h * k3
     k4 = system.vector_field(z4, a[2])
     return q + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), (z2, z3, z4)
+
+
+def _rk4_step(system, h, q, a):
+    """One RK4 step (XLA drops the unused stage states)."""
+    return _rk4_step_stages(system, h, q, a)[0]
 
 
 def _rk4_tangent(system, h, z, a, dq, da):
