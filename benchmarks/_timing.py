@@ -24,6 +24,13 @@ def loops_hoisted(compiled_text: str) -> list[int]:
     return [compiled_text.count('xla_cpu_small_call="true"'), compiled_text.count(" while(")]
 
 
+def _hoisted(compiled) -> list[int] | None:
+    try:
+        return loops_hoisted(compiled.as_text())
+    except Exception:  # as_text is not available on every backend
+        return None
+
+
 def time_jax(fn: Callable, *args, repeats: int = 15, min_sample_s: float = 0.02) -> dict:
     """Time ``jax.jit(fn)(*args)``: compile time, then the median over repeats.
 
@@ -36,10 +43,7 @@ def time_jax(fn: Callable, *args, repeats: int = 15, min_sample_s: float = 0.02)
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    try:
-        hoisted = loops_hoisted(compiled.as_text())
-    except Exception:  # as_text is not available on every backend
-        hoisted = None
+    hoisted = _hoisted(compiled)
     for _ in range(2):
         jax.block_until_ready(compiled(*args))
     t0 = time.perf_counter()
@@ -65,8 +69,10 @@ def time_interleaved(
     :func:`time_jax`, >= 20 ms), back to back, so both see the same state of a
     shared machine; ``ratio`` is the median over repeats of the paired ratios
     python / jax, robust to drift that would bias a ratio of separate runs.
+    ``jax`` also has ``loops_hoisted``.
     """
     compiled = jax.jit(jax_fn).lower(*jax_args).compile()
+    hoisted = _hoisted(compiled)
     for _ in range(2):
         jax.block_until_ready(compiled(*jax_args))
     py_fn(*py_args)
@@ -84,4 +90,5 @@ def time_interleaved(
         jax.block_until_ready(out)
         jax_s.append((time.perf_counter() - t0) / inner)
     ratios = np.asarray(py_s) / np.asarray(jax_s)
-    return {"jax": _stats(jax_s), "python": _stats(py_s), "ratio": _stats(list(ratios))}
+    jax_stats = {**_stats(jax_s), "loops_hoisted": hoisted}
+    return {"jax": jax_stats, "python": _stats(py_s), "ratio": _stats(list(ratios))}

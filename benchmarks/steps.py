@@ -119,6 +119,17 @@ def vmap_rows(
     return rows
 
 
+def baseline_case(system: str, samples: int):
+    """``(problem, gamma, p, args)``: the K1 problem, a perturbed control ``p`` and the
+    positional arguments of :func:`scipy_baseline.paper_step` for the same step."""
+    problem, gamma = make_problem(system, "K1", samples)
+    sim = scipy_baseline.PAPER_SIMULATIONS[CONFIGS[system, "K1"]]
+    p = perturbed_controls(problem, 1)[0]
+    ts = np.asarray(problem.grid.ts)
+    args = (system, ts, np.asarray(p), sim["q0"], sim["desired"], "K1", gamma)
+    return problem, gamma, p, args
+
+
 def baseline_rows(
     samples: int,
     systems: list[str],
@@ -136,11 +147,7 @@ def baseline_rows(
     """
     rows = []
     for system in systems:
-        problem, gamma = make_problem(system, "K1", samples)
-        sim = scipy_baseline.PAPER_SIMULATIONS[CONFIGS[system, "K1"]]
-        ts = np.asarray(problem.grid.ts)
-        p = perturbed_controls(problem, 1)[0]
-        args = (system, ts, np.asarray(p), sim["q0"], sim["desired"], "K1", gamma)
+        problem, gamma, p, args = baseline_case(system, samples)
 
         def run(*a):
             return scipy_baseline.paper_step(*a, rtol=rtol, atol=atol)

@@ -37,16 +37,12 @@ def _measure(samples: int, systems: list[str], repeats: int, rtol: float, atol: 
     import numpy as np
 
     from . import scipy_baseline, steps
-    from ._timing import loops_hoisted, time_interleaved
+    from ._timing import time_interleaved
 
     kinds = steps.integrator_kinds()
     out = []
     for system in systems:
-        problem, gamma = steps.make_problem(system, "K1", samples)
-        p = steps.perturbed_controls(problem, 1)[0]
-        sim = scipy_baseline.PAPER_SIMULATIONS[steps.CONFIGS[system, "K1"]]
-        args = (system, np.asarray(problem.grid.ts), np.asarray(p), sim["q0"], sim["desired"])
-        args = (*args, "K1", gamma)
+        problem, gamma, p, args = steps.baseline_case(system, samples)
 
         def baseline(*a):
             return scipy_baseline.paper_step(*a, rtol=rtol, atol=atol)
@@ -55,12 +51,11 @@ def _measure(samples: int, systems: list[str], repeats: int, rtol: float, atol: 
         for name in KINDS:
             step = steps.theta_step(problem, kinds[name], gamma)
             t = time_interleaved(step, (problem.u0,), baseline, args, repeats=repeats)
-            text = jax.jit(step).lower(problem.u0).compile().as_text()
             _, J, _ = jax.jit(lambda p_, i=kinds[name]: i.errors_and_jacobian(problem, p_))(p)
             J_ref = J if J_ref is None else J_ref
             row = dict(kind="step-xla", system=system, task="K1", method=name)
             row.update(samples=samples, batch=1, xla_flags=os.environ.get("XLA_FLAGS", ""))
-            row.update(t["jax"], loops_hoisted=loops_hoisted(text))
+            row.update(t["jax"])
             row.update(baseline_median_s=t["python"]["median_s"])
             row.update(ratio_baseline_to_this=t["ratio"]["median_s"], ratio_iqr=t["ratio"]["iqr_s"])
             row["jacobian_rel_diff"] = float(np.max(np.abs(J - J_ref)) / np.max(np.abs(J_ref)))
