@@ -1,4 +1,4 @@
-"""Batched solves, multistart and sharding over devices (trajrep._batch)."""
+"""Batched solves, multistart and sharding over devices (trajrep._batch, _multistart, _sharding)."""
 
 import os
 import subprocess
@@ -15,14 +15,8 @@ jax.config.update("jax_enable_x64", True)
 
 import trajrep  # noqa: E402
 from trajrep import Status  # noqa: E402
-from trajrep._batch import (  # noqa: E402
-    best_index,
-    control_rms,
-    fourier_perturbations,
-    multistart,
-    solve_batch,
-    take,
-)
+from trajrep._batch import best_index, solve_batch, take  # noqa: E402
+from trajrep._multistart import control_rms, fourier_perturbations, multistart  # noqa: E402
 
 N = 100
 
@@ -189,7 +183,7 @@ _SHARDED_SCRIPT = textwrap.dedent(
     import jax, jax.numpy as jnp, numpy as np
     jax.config.update("jax_enable_x64", True)
     import trajrep
-    from trajrep._batch import solve_sharded
+    from trajrep._sharding import solve_sharded
     assert jax.device_count() == 2, jax.devices()
     ref = np.load(sys.argv[1])
     sim = trajrep.paper.simulation(3, num_steps=int(ref["N"]))

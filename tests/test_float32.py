@@ -71,6 +71,6 @@ def test_float32_dtypes(result):
 
 def test_float32_error_falls(result):
     assert result["finite"]
-    assert result["status"] in ("converged", "saturated", "theta_max"), result
+    assert result["status"] in ("converged", "saturated", "stalled", "theta_max"), result
     assert result["e1"] <= 1e-2 * result["e0"], result
     assert result["steps"] > 10

@@ -50,7 +50,9 @@ def test_history_is_consistent(paper_run):
 def test_sim1_saturates_at_positive_error():
     sim = trajrep.paper.simulation(1, N)
     sol = trajrep.solve(sim.problem, sim.solver())
-    assert sol.status == trajrep.Status.SATURATED
+    # The explicit θ integrator stops at its step floor on the way to the plateau.
+    assert sol.status == trajrep.Status.STALLED, sol.message
+    assert sol.reason == trajrep.StopReason.STEP_FLOOR
     e = float(sol.error_final[0])
     assert 1e-3 < e < 0.05 * float(sol.error_initial[0])
     assert np.all(np.isfinite(sol.controls))
@@ -66,7 +68,8 @@ def test_sim2_recovers_the_exact_control():
     """
     sim = trajrep.paper.simulation(2, N)
     sol = trajrep.solve(sim.problem, sim.solver())
-    assert int(sol.status) in (trajrep.Status.CONVERGED, trajrep.Status.SATURATED)
+    ok = (trajrep.Status.CONVERGED, trajrep.Status.SATURATED, trajrep.Status.STALLED)
+    assert int(sol.status) in ok, sol.message
     assert float(jnp.sum(sol.error_final)) < 1e-5 * float(jnp.sum(sol.error_initial))
     u = np.asarray(sol.controls)
     interior = u[N // 10 : -N // 10]
@@ -97,7 +100,8 @@ def test_all_four_classes_solve_sim2(klass):
     opts = dict(CLASSES[klass])
     sim = trajrep.paper.simulation(2, N, control=opts.pop("control"))
     sol = trajrep.solve(sim.problem, sim.solver(max_steps=1024, **opts))
-    assert int(sol.status) in (trajrep.Status.CONVERGED, trajrep.Status.SATURATED)
+    ok = (trajrep.Status.CONVERGED, trajrep.Status.SATURATED, trajrep.Status.STALLED)
+    assert int(sol.status) in ok, sol.message
     assert float(jnp.sum(sol.error_final)) < 1e-4 * float(jnp.sum(sol.error_initial))
 
 
@@ -133,6 +137,11 @@ def test_second_call_does_not_recompile():
     trajrep.solve(problem, solver)
     count = len(system.traces)
     assert count > 0
+    # The entry point's checks evaluate the system's shapes (a trace of drift) on every call;
+    # the solve itself must not trace again.
+    problem.check()
+    per_check = len(system.traces) - count
+    assert per_check < count
     sol = trajrep.solve(problem, solver, u0=problem.u0 * 1.1)
-    assert len(system.traces) == count
+    assert len(system.traces) == count + 2 * per_check
     assert np.isfinite(float(sol.error_final[0]))

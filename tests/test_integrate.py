@@ -68,15 +68,14 @@ def test_step_jacobians_from_stage_states_equal_jacobian_of_the_step(case):
     _, problem, p = case
     if not isinstance(problem.control, trajrep.SampledControl):
         pytest.skip("stage controls of a parametric control: covered by the J tests")
-    from trajrep._integrate import _rk4_step, _stage_controls
 
     integ = trajrep.RK4()
     states, stages = jax.jit(lambda p_: integ.rollout_stages(problem, p_))(p)
     plain = jax.jit(lambda p_: integ.rollout(problem, p_))(p)
     np.testing.assert_allclose(states, plain, rtol=1e-13, atol=1e-13)  # fused differently
     np.testing.assert_array_equal(stages[:, 0], states[:-1])
-    a = _stage_controls(problem, p)
-    step = jax.tree_util.Partial(_rk4_step, problem.system, problem.grid.step)
+    a = problem.control.stage_controls(p, problem.grid)
+    step = integ.step_function(problem)
     Fq_ref, Fa_ref = jax.vmap(jax.jacfwd(step, argnums=(0, 1)))(states[:-1], a)
     scale = max(np.max(np.abs(Fq_ref)), np.max(np.abs(Fa_ref)))
     for mode in ("fwd", "rev"):

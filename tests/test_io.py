@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import re
+import zipfile
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +40,9 @@ def _fields(sol):
 def assert_bitwise_equal(a, b):
     for name, x in _fields(a).items():
         y = getattr(b, name)
+        if not isinstance(x, np.ndarray | jax.Array):  # a static field (e.g. a label)
+            assert x == y, (name, x, y)
+            continue
         x, y = np.asarray(x), np.asarray(y)
         assert x.dtype == y.dtype, (name, x.dtype, y.dtype)
         assert x.shape == y.shape, (name, x.shape, y.shape)
@@ -78,6 +83,7 @@ def test_metadata(tmp_path, sim, solver, solution):
     assert s["theta_solver"]["class"] == "Tsit5" and s["integrator"]["class"] == "RK4"
     assert meta["user"] == {"run": 7}
     assert meta["dtypes"]["status"] == "int32" and meta["dtypes"]["control"] == "float64"
+    assert meta["shapes"]["controls"] == [N + 1, 2] and meta["shapes"]["status"] == []
     json.dumps(meta)  # plain JSON all the way down
 
 
@@ -124,11 +130,196 @@ def test_save_rejects_bad_input(tmp_path, solution):
         save_solution(tmp_path / "x.npz", solution, metadata={"f": object()})
 
 
-def test_load_rejects_foreign_file(tmp_path):
-    path = tmp_path / "other.npz"
-    np.savez(path, a=np.zeros(3))
-    with pytest.raises(ValueError, match="is not a saved trajrep.Solution"):
+# Damaged files: each must give a ValueError naming the path, what was expected and what was
+# found (or FileNotFoundError for no file), from load_solution and load_metadata alike.
+
+EXPECTED = "expected a trajrep solution file written by trajrep.save_solution (format version 2)"
+
+
+def _damaged(path, found):
+    """The regex of the whole message for a damaged ``path``; ``found`` is a regex too."""
+    return re.escape(f"cannot load {str(path)!r}: {EXPECTED}; found ") + found
+
+
+def _saved(tmp_path, solution, name="sol.npz"):
+    path = tmp_path / name
+    save_solution(path, solution)
+    return path
+
+
+def _rewrite(path, edit):
+    """Rewrite the npz at ``path`` with ``edit(dict of its arrays)`` applied."""
+    with np.load(path) as data:
+        arrays = dict(data)
+    edit(arrays)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def _edit_metadata(path, edit):
+    def apply(arrays):
+        meta = json.loads(str(arrays["__metadata__"]))
+        edit(meta)
+        arrays["__metadata__"] = np.array(json.dumps(meta))
+
+    _rewrite(path, apply)
+
+
+def _assert_both_raise(path, match, error=ValueError):
+    with pytest.raises(error, match=match):
         load_solution(path)
+    with pytest.raises(error, match=match):
+        load_metadata(path)
+
+
+def test_load_rejects_random_bytes(tmp_path):
+    path = tmp_path / "noise.npz"
+    path.write_bytes(np.random.default_rng(0).integers(0, 256, 1000, dtype=np.uint8).tobytes())
+    _assert_both_raise(path, _damaged(path, r"a file that is not a zip/npz archive \(it begins b"))
+
+
+def test_load_rejects_text_file(tmp_path):
+    path = tmp_path / "notes.txt"
+    path.write_text("theta, error\n0.0, 1.0\n")
+    _assert_both_raise(
+        path,
+        _damaged(path, re.escape("a file that is not a zip/npz archive (it begins b'theta, e')")),
+    )
+
+
+def test_load_rejects_empty_file(tmp_path):
+    path = tmp_path / "empty.npz"
+    path.write_bytes(b"")
+    _assert_both_raise(path, _damaged(path, re.escape("an empty file (0 bytes)")))
+
+
+def test_load_rejects_npy_file(tmp_path):
+    path = tmp_path / "one.npy"
+    np.save(path, np.zeros(3))
+    _assert_both_raise(path, _damaged(path, re.escape("a single .npy array, not an .npz archive")))
+
+
+def test_load_rejects_truncated_file(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    _assert_both_raise(
+        path,
+        _damaged(path, rf"a truncated or damaged zip archive \({len(data) // 2} bytes; it begins"),
+    )
+
+
+def test_load_rejects_damaged_array(tmp_path, solution):
+    # The zip directory is intact but one member's bytes are not: its CRC check fails.
+    path = _saved(tmp_path, solution)
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo("controls.npy")
+    data = bytearray(path.read_bytes())
+    # The last byte of the member's data (its local header is at least 30 bytes long).
+    at = info.header_offset + 30 + len(info.filename) + info.file_size - 1
+    data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(
+        ValueError, match=_damaged(path, r"a damaged array 'controls' \(BadZipFile")
+    ):
+        load_solution(path)
+    assert load_metadata(path)["format_version"] == 2  # the metadata itself is intact
+
+
+def test_load_rejects_npz_without_metadata(tmp_path):
+    path = tmp_path / "other.npz"
+    np.savez(path, a=np.zeros(3), b=np.ones(2))
+    _assert_both_raise(
+        path,
+        _damaged(
+            path,
+            re.escape("an npz archive without the '__metadata__' entry (missing metadata); ")
+            + re.escape("it holds 'a', 'b'"),
+        ),
+    )
+
+
+def test_load_rejects_metadata_not_json(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _rewrite(path, lambda a: a.update(__metadata__=np.array("{format: trajrep")))
+    _assert_both_raise(path, _damaged(path, r"metadata that is not JSON \(Expecting"))
+
+
+def test_load_rejects_metadata_not_a_string(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _rewrite(path, lambda a: a.update(__metadata__=np.arange(3)))
+    _assert_both_raise(
+        path,
+        _damaged(
+            path, re.escape("metadata that is not a JSON string (a int64 array of shape (3,))")
+        ),
+    )
+
+
+def test_load_rejects_other_format(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _edit_metadata(path, lambda m: m.update(format="someone.Else"))
+    _assert_both_raise(
+        path, _damaged(path, re.escape("metadata of another format ('someone.Else')"))
+    )
+
+
+def test_load_rejects_wrong_format_version(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _edit_metadata(path, lambda m: m.update(format_version=9, trajrep_version="9.0"))
+    _assert_both_raise(
+        path,
+        _damaged(
+            path,
+            re.escape(
+                "unsupported format version 9 (written by trajrep 9.0); "
+                "this trajrep reads version 2"
+            ),
+        ),
+    )
+    _edit_metadata(path, lambda m: m.pop("format_version"))
+    _assert_both_raise(path, _damaged(path, re.escape("unsupported format version None")))
+
+
+def test_load_rejects_missing_arrays(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _rewrite(path, lambda a: [a.pop("ts"), a.pop("controls")])
+    with pytest.raises(
+        ValueError, match=_damaged(path, re.escape("missing array(s) 'controls', 'ts'"))
+    ):
+        load_solution(path)
+    assert load_metadata(path)["status"] == solution.status_name
+
+
+def test_load_rejects_wrong_dtype(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _rewrite(path, lambda a: a.update(controls=a["controls"].astype(np.float32)))
+    with pytest.raises(
+        ValueError,
+        match=_damaged(
+            path, re.escape("array 'controls' of dtype float32 (the metadata records float64)")
+        ),
+    ):
+        load_solution(path)
+
+
+def test_load_rejects_wrong_shape(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _rewrite(path, lambda a: a.update(states=a["states"][:10]))
+    n, d = np.shape(solution.states)
+    with pytest.raises(
+        ValueError,
+        match=_damaged(
+            path, re.escape(f"array 'states' of shape (10, {d}) (the metadata records ({n}, {d}))")
+        ),
+    ):
+        load_solution(path)
+
+
+def test_load_missing_path(tmp_path):
+    path = tmp_path / "nowhere" / "sol.npz"
+    match = re.escape(f"[Errno 2] no such file; {EXPECTED}: {str(path)!r}")
+    _assert_both_raise(path, match, FileNotFoundError)
 
 
 def test_same_inputs_bit_identical(sim, solver, solution):
@@ -137,3 +328,24 @@ def test_same_inputs_bit_identical(sim, solver, solution):
     assert_bitwise_equal(solution, again)
     rebuilt = trajrep.paper.simulation(2, num_steps=N)
     assert_bitwise_equal(solution, trajrep.solve(rebuilt.problem, rebuilt.solver(max_steps=64)))
+
+
+def test_round_trip_of_an_iterative_solution(tmp_path):
+    # The static label ("iteration") and the stop reason survive the round trip.
+    sim = trajrep.paper.simulation(3, num_steps=20)
+    problem = dataclasses.replace(sim).problem
+    problem = trajrep.Problem(
+        problem.system,
+        trajrep.ScalarTaskMap(problem.task.desired, control_penalty=1e-2),
+        problem.q0,
+        problem.u0,
+        horizon=problem.grid.horizon,
+        num_steps=20,
+    )
+    sol = trajrep.solve(problem, trajrep.LevenbergMarquardt(max_steps=30))
+    path = tmp_path / "lm.npz"
+    save_solution(path, sol)
+    loaded = load_solution(path)
+    assert loaded.progress_label == "iteration"
+    assert loaded.reason_name == sol.reason_name
+    assert_bitwise_equal(sol, loaded)

@@ -8,14 +8,8 @@ import optax
 import pytest
 
 import trajrep
-from trajrep._methods.first_order import OptaxMinimiser
-from trajrep._methods.gauss_newton import (
-    GaussNewton,
-    LevenbergMarquardt,
-    penalty_blocks,
-    residuals,
-    riccati_model,
-)
+from trajrep._solver import GaussNewton, LevenbergMarquardt, OptaxMinimiser
+from trajrep._solver._lq_model import penalty_blocks, residuals, riccati_model
 
 jax.config.update("jax_enable_x64", True)
 

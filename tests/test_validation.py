@@ -1,18 +1,18 @@
 """Bad input fails at the API boundary with a message naming the parameter.
 
 Each case builds something through the public API (``trajrep.Problem``,
-``trajrep.solve`` or ``check_solver``) and asserts the error type and a
+``trajrep.solve`` or a solver's constructor) and asserts the error type and a
 fragment of the message: the parameter, the expectation and what was given.
 """
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import trajrep
-from trajrep._validate import check_solver
 
 jax.config.update("jax_enable_x64", True)
 
@@ -231,7 +231,7 @@ def test_solve_not_a_problem():
 
 
 def test_solve_not_a_solver(problem):
-    with pytest.raises(TypeError, match="solver must be a trajrep solver; got str"):
+    with pytest.raises(TypeError, match="solver must be a trajrep solver .*; got str"):
         trajrep.solve(problem, "tsit5")
 
 
@@ -251,7 +251,7 @@ def test_solve_u0_str(problem):
         trajrep.solve(problem, u0="zeros")
 
 
-# --- check_solver ------------------------------------------------------------------------------
+# --- solver options (checked at construction) -------------------------------------------------
 
 SOLVER_CASES = [
     ("gamma<0", dict(gamma=-1.0), ValueError, "gamma must be a finite number > 0; got -1.0"),
@@ -291,24 +291,24 @@ SOLVER_CASES = [
 )
 def test_check_solver(options, exc, message):
     with pytest.raises(exc) as info:
-        check_solver(trajrep.ThetaFlow(**options))
+        trajrep.ThetaFlow(**options)
     assert message in str(info.value), str(info.value)
 
 
 def test_check_solver_accepts_defaults_and_paper_classes():
-    check_solver(trajrep.ThetaFlow())
-    check_solver(trajrep.ThetaFlow(gamma=jnp.asarray(4.0), damping=0.0))
-    check_solver(trajrep.ThetaFlow(theta_solver=diffrax.Euler(), dtheta=0.05, dtheta_min=None))
+    trajrep.ThetaFlow()
+    trajrep.ThetaFlow(gamma=jnp.asarray(4.0), damping=0.0)
+    trajrep.ThetaFlow(theta_solver=diffrax.Euler(), dtheta=0.05, dtheta_min=None)
 
 
-def test_check_solver_not_a_solver():
+def test_check_solver_not_a_solver(problem):
     with pytest.raises(TypeError, match="solver must be a trajrep solver"):
-        check_solver(diffrax.Tsit5())
+        trajrep.solve(problem, diffrax.Tsit5())
 
 
-# Through trajrep.solve: these need `check_solver(solver)` called in trajrep.solve before
-# `_solve` (the lead wires it). Until then they fail, which is the point: they must not be
-# silently skipped. A small max_steps keeps an unchecked run short.
+# Through trajrep.solve, on solvers changed with equinox.tree_at (which skips __init__ and so
+# __check_init__): the entry point checks the options again. A small max_steps keeps an
+# unchecked run short.
 SOLVE_SOLVER_CASES = [
     ("gamma<0", dict(gamma=-1.0), ValueError, "gamma must be a finite number > 0; got -1.0"),
     ("saturation=0", dict(saturation=0.0), ValueError, "saturation must be a number in (0, 1)"),
@@ -322,8 +322,10 @@ SOLVE_SOLVER_CASES = [
     ids=[c[0] for c in SOLVE_SOLVER_CASES],
 )
 def test_solve_checks_solver(problem, options, exc, message):
+    ((name, value),) = options.items()
+    solver = eqx.tree_at(lambda s: getattr(s, name), trajrep.ThetaFlow(max_steps=4), value)
     with pytest.raises(exc) as info:
-        trajrep.solve(problem, trajrep.ThetaFlow(max_steps=4, **options))
+        trajrep.solve(problem, solver)
     assert message in str(info.value), str(info.value)
 
 
@@ -398,10 +400,10 @@ def test_midflow_blowup_fixed_step_is_diverged(escape_problem):
 
 def test_midflow_blowup_adaptive_is_not_converged(escape_problem):
     # Tsit5's trial steps see inf and are rejected until Δθ < dtheta_min/γ: the solve ends
-    # at θ = 0 (currently reported SATURATED by the dtheta_min stiffness stop). It must at
-    # least never be CONVERGED nor MAX_STEPS/THETA_MAX.
+    # at θ = 0 by the step floor (STALLED), or as DIVERGED when the smallest step blows up.
+    # It must never be CONVERGED nor MAX_STEPS/THETA_MAX.
     sol = trajrep.solve(escape_problem, trajrep.ThetaFlow(max_steps=16))
-    assert int(sol.status) in (trajrep.Status.DIVERGED, trajrep.Status.SATURATED), sol.status_name
+    assert int(sol.status) in (trajrep.Status.DIVERGED, trajrep.Status.STALLED), sol.message
     assert_honest(sol)
 
 
@@ -413,11 +415,13 @@ def test_step_budget_is_max_steps():
     assert_honest(sol)
 
 
-def test_simulation_1_is_saturated():
-    # Non-admissible line (paper, Sim. 1): the error stops falling at e* > 0.
+def test_simulation_1_stops_below_a_tenth():
+    # Non-admissible line (paper, Sim. 1): the error falls towards e* > 0 until the explicit
+    # θ integrator's step floor stops it (STALLED, reason STEP_FLOOR).
     sim = trajrep.paper.simulation(1, num_steps=100)
     sol = trajrep.solve(sim.problem, sim.solver())
-    assert sol.status == trajrep.Status.SATURATED, sol.status_name
+    assert sol.status == trajrep.Status.STALLED, sol.message
+    assert sol.reason == trajrep.StopReason.STEP_FLOOR
     e0, e1 = float(sol.error_initial[0]), float(sol.error_final[0])
     assert 0.0 < e1 < 0.1 * e0
     assert_honest(sol)

@@ -9,12 +9,8 @@ from importlib.metadata import PackageNotFoundError, version
 
 from . import paper as paper
 from . import systems as systems
-from ._base import AbstractSolver as AbstractSolver
-from ._batch import batch_mesh as batch_mesh
 from ._batch import best_index as best_index
-from ._batch import multistart as multistart
 from ._batch import solve_batch as solve_batch
-from ._batch import solve_sharded as solve_sharded
 from ._batch import take as take
 from ._certificate import Certificate as Certificate
 from ._certificate import certify as certify
@@ -22,7 +18,6 @@ from ._control import AbstractControl as AbstractControl
 from ._control import FourierControl as FourierControl
 from ._control import LegendreControl as LegendreControl
 from ._control import SampledControl as SampledControl
-from ._flow import ThetaFlow as ThetaFlow
 from ._grid import TimeGrid as TimeGrid
 from ._implicit import implicit_solve as implicit_solve
 from ._integrate import RK4 as RK4
@@ -38,14 +33,22 @@ from ._jacobian import apply_jacobian as apply_jacobian
 from ._jacobian import linearise as linearise
 from ._jacobian import paper_pseudo_inverse as paper_pseudo_inverse
 from ._jacobian import pseudo_inverse as pseudo_inverse
-from ._methods import GaussNewton as GaussNewton
-from ._methods import LevenbergMarquardt as LevenbergMarquardt
-from ._methods import MultipleShooting as MultipleShooting
-from ._methods import OptaxMinimiser as OptaxMinimiser
+from ._multistart import multistart as multistart
 from ._problem import Problem as Problem
+from ._sharding import batch_mesh as batch_mesh
+from ._sharding import solve_sharded as solve_sharded
 from ._solution import Solution as Solution
 from ._solution import Status as Status
+from ._solution import StopReason as StopReason
 from ._solve import solve as solve
+from ._solver import AbstractIterativeSolver as AbstractIterativeSolver
+from ._solver import AbstractSolver as AbstractSolver
+from ._solver import GaussNewton as GaussNewton
+from ._solver import LevenbergMarquardt as LevenbergMarquardt
+from ._solver import MultipleShooting as MultipleShooting
+from ._solver import OptaxMinimiser as OptaxMinimiser
+from ._solver import Report as Report
+from ._solver import ThetaFlow as ThetaFlow
 from ._system import ControlAffineSystem as ControlAffineSystem
 from ._system import FunctionSystem as FunctionSystem
 from ._task import AbstractTaskMap as AbstractTaskMap

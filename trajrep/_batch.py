@@ -1,43 +1,30 @@
-"""Many problems at once: batched solves, multistart and sharding over devices.
+"""Many problems at once: one ``jax.vmap`` of the solve.
 
-The θ-flow (13) is one ``equinox.filter_jit``-compiled function of the
-problem's arrays, so a batch of problems is a ``jax.vmap`` of it. Each member
-of the batch keeps its own adaptive θ steps, stop rules and :class:`Status`:
-under ``vmap`` diffrax's while loop runs until the last member stops, and a
-member that has stopped (converged, saturated or diverged) is frozen, so one
-problem diverging does not spoil the others. The result is one
-:class:`Solution` whose every leaf has a leading batch axis; :func:`take`
-picks one problem out of it.
-
-Convergence of the flow depends on ``u_0`` (the paper's open problem, Sec. 5),
-which is what :func:`multistart` is for: ``K`` initial controls solved as one
-batch, keeping the lowest final ``e_T``.
+The solve is one ``equinox.filter_jit``-compiled function of the problem's
+arrays, so a batch of problems is a ``jax.vmap`` of it. Each member of the
+batch keeps its own adaptive steps, stop rules and :class:`Status`: under
+``vmap`` the while loop runs until the last member stops, and a member that
+has stopped (converged, saturated or diverged) is frozen, so one problem
+diverging does not spoil the others. The result is one :class:`Solution`
+whose every leaf has a leading batch axis; :func:`take` picks one problem out
+of it. Multistart (:mod:`trajrep._multistart`) and sharding over devices
+(:mod:`trajrep._sharding`) build on this.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
-from jaxtyping import Array, PRNGKeyArray
+from jaxtyping import Array
 
-from ._base import AbstractSolver
-from ._control import FourierControl
-from ._flow import ThetaFlow
 from ._problem import Problem
 from ._solution import Solution, Status
-from ._solve import _solve
-from ._validate import check_entry
-
-BATCH_AXIS = "batch"
-"""Name of the mesh axis that :func:`solve_sharded` splits the batch over."""
-
+from ._solve import _solve, check_entry
+from ._solver import AbstractSolver, ThetaFlow
 
 # ---------------------------------------------------------------------------
 # Checks at the API boundary (concrete arrays only, before anything is traced).
@@ -195,7 +182,8 @@ def solve_batch(
             An int solves chunks of that many members one after another
             (``jax.lax.map``); ``1`` is a compiled loop of single solves, which
             is as fast per problem as single solves on a CPU.
-        throw: raise if any member ends as ``DIVERGED``.
+        throw: raise if any member ends neither converged nor saturated (as
+            :func:`trajrep.solve`).
 
     Returns:
         A :class:`Solution` whose leaves have a leading batch axis ``B``:
@@ -209,10 +197,12 @@ def solve_batch(
         >>> sols.status, sols.error_final[:, 0]
     """
     solver = ThetaFlow() if solver is None else solver
-    check_entry(problem, solver)
-    args, size = _batched_args(problem, solver, u0, q0, gamma, desired)
-    if problem_axes is not None:
+    psize = None
+    if problem_axes is not None and isinstance(problem, Problem):
         psize = _problem_batch_size(problem, problem_axes)
+    check_entry(problem, solver, batched_problem=problem_axes is not None)
+    args, size = _batched_args(problem, solver, u0, q0, gamma, desired)
+    if psize is not None:
         if size is not None and size != psize:
             raise ValueError(f"the problem's batch size {psize} differs from the arguments' {size}")
         size = psize
@@ -237,190 +227,3 @@ def best_index(solutions: Solution) -> Array:
     e = jnp.sum(solutions.error_final, axis=-1)
     ok = (solutions.status != Status.DIVERGED) & jnp.isfinite(e)
     return jnp.where(jnp.any(ok), jnp.argmin(jnp.where(ok, e, jnp.inf)), 0)
-
-
-# ---------------------------------------------------------------------------
-# Multistart.
-
-
-def fourier_perturbations(
-    problem: Problem, key: PRNGKeyArray, num: int, scale: float, harmonics: int = 3
-) -> Array:
-    """``num`` random low-order Fourier controls in the problem's representation.
-
-    Each is ``delta(t) = c_0 + sum_{k<=harmonics} (a_k cos(2πkt/T) + b_k sin(2πkt/T))``
-    per control component, with normal coefficients damped like ``1/k`` (smooth,
-    low-frequency shapes), scaled to the RMS amplitude
-    ``sqrt(||delta||^2_{L2} / T) = scale``, then projected onto ``problem.control``.
-
-    Returns:
-        An array of shape ``(num, *problem.u0.shape)``.
-    """
-    grid, m = problem.grid, problem.system.control_dim
-    basis = FourierControl(harmonics)
-    decay = jnp.concatenate([jnp.ones(1), 1.0 / jnp.tile(jnp.arange(1, harmonics + 1), 2)])
-    coef = jax.random.normal(key, (num, 2 * harmonics + 1, m), dtype=problem.u0.dtype)
-    coef = coef * decay[:, None]
-    # ||delta||^2 = sum_j M_jj c_j^2 exactly for the orthogonal Fourier basis.
-    rms = jnp.sqrt(jax.vmap(lambda c: basis.inner(c, c, grid))(coef) / grid.horizon)
-    coef = coef * (scale / rms)[:, None, None]
-
-    def project(c):
-        return problem.control.project(lambda t: basis.evaluate(c, t, grid), grid, m)
-
-    return jax.vmap(project)(coef)
-
-
-def control_rms(problem: Problem, p: Array) -> Array:
-    """The RMS amplitude ``sqrt(<u, u>_{L2} / T)`` of the control with parameters ``p``."""
-    return jnp.sqrt(problem.control.inner(p, p, problem.grid) / problem.grid.horizon)
-
-
-def multistart(
-    problem: Problem,
-    solver: AbstractSolver | None = None,
-    *,
-    num_starts: int = 16,
-    seed: int = 0,
-    scale: float | None = None,
-    harmonics: int = 3,
-    chunk_size: int | None = None,
-) -> tuple[Solution, Solution]:
-    """Solve from ``num_starts`` initial controls as one batch and keep the best.
-
-    The starts are ``problem.u0`` itself and ``num_starts - 1`` perturbations
-    ``u0 + delta_k``, where ``delta_k`` are random Fourier terms up to
-    ``harmonics`` (see :func:`fourier_perturbations`), drawn with
-    ``jax.random.key(seed)``. The best start has the lowest final ``sum(e_T)``
-    among those that did not diverge (:func:`best_index`); since ``u0`` is
-    among the starts, multistart never does worse than a single solve.
-
-    Args:
-        problem: the :class:`Problem`.
-        solver: the method, default :class:`ThetaFlow`.
-        num_starts: ``K >= 1``, the batch size.
-        seed: the seed of the perturbations.
-        scale: the RMS amplitude of each perturbation; default the RMS
-            amplitude of ``u0`` (1 if ``u0 = 0``).
-        harmonics: the highest harmonic of the perturbations.
-        chunk_size: as in :func:`solve_batch`.
-
-    Returns:
-        ``(best, solutions)``: the best solution (unbatched) and the batch of all
-        ``K`` (start ``k`` is ``take(solutions, k)``, start 0 is ``u0``).
-    """
-    if not isinstance(num_starts, int) or num_starts < 1:
-        raise ValueError(f"num_starts must be an int >= 1; got {num_starts!r}")
-    if not isinstance(harmonics, int) or harmonics < 0:
-        raise ValueError(f"harmonics must be an int >= 0; got {harmonics!r}")
-    if scale is None:
-        scale = float(control_rms(problem, problem.u0))
-        scale = scale if scale > 0 else 1.0
-    if not math.isfinite(scale) or scale <= 0:
-        raise ValueError(f"scale must be finite and > 0; got {scale!r}")
-    u0 = problem.u0[None]
-    if num_starts > 1:
-        delta = fourier_perturbations(
-            problem, jax.random.key(seed), num_starts - 1, scale, harmonics
-        )
-        u0 = jnp.concatenate([u0, problem.u0 + delta], axis=0)
-    solutions = solve_batch(problem, solver, u0=u0, chunk_size=chunk_size)
-    return take(solutions, best_index(solutions)), solutions
-
-
-# ---------------------------------------------------------------------------
-# Several devices.
-
-
-def batch_mesh(devices=None) -> Mesh:
-    """A one-axis mesh named ``"batch"`` over ``devices`` (default: all, ``jax.devices()``)."""
-    devices = jax.devices() if devices is None else devices
-    return Mesh(np.asarray(devices), (BATCH_AXIS,))
-
-
-@eqx.filter_jit
-def _solve_sharded(problem, solver, args, mesh, chunk_size):
-    dynamic, static = eqx.partition((problem, solver, args), eqx.is_array)
-
-    def local(dyn):
-        # Each device solves its own slice with its own while loop: nothing is
-        # communicated, so a device's loop ends when its own members stop.
-        pr, so, a = eqx.combine(dyn, static)
-        return _map_members(lambda a_: _one(pr, so, a_, False), a, chunk_size)
-
-    # The problem and solver are replicated (P()); the batched arguments and
-    # every leaf of the result are split over the batch axis.
-    # check_vma=False: the body has no collectives, and the replicated problem
-    # arrays meet per-device values inside lax.scan/while carries, which the
-    # varying-manual-axes type check would otherwise reject.
-    specs = (P(), P(), P(BATCH_AXIS))
-    sharded = jax.shard_map(
-        local, mesh=mesh, in_specs=(specs,), out_specs=P(BATCH_AXIS), check_vma=False
-    )
-    return sharded(dynamic)
-
-
-def solve_sharded(
-    problem: Problem,
-    solver: AbstractSolver | None = None,
-    u0_batch: Array | None = None,
-    mesh: Mesh | None = None,
-    *,
-    q0: Array | None = None,
-    gamma: Array | None = None,
-    chunk_size: int | None = None,
-) -> Solution:
-    """:func:`solve_batch` with the batch split over several devices.
-
-    The batch is laid out with ``NamedSharding(mesh, PartitionSpec("batch"))``
-    and solved by ``jax.shard_map`` inside ``jax.jit`` (``equinox.filter_jit``):
-    each device runs the vmapped θ-flow on its own slice, independently. The
-    problem and solver are replicated. A batch that does not divide evenly is
-    padded with copies of its last member, which are dropped from the result.
-    The numbers equal :func:`solve_batch`'s (same arithmetic per member).
-
-    Multi-host use: start the same program on every host and call
-    ``jax.distributed.initialize()`` (or
-    ``jax.distributed.initialize(coordinator_address, num_processes, process_id)``
-    outside a managed cluster) before anything else touches JAX. Then
-    ``jax.devices()``, and so the default mesh, spans the devices of all hosts.
-    Give every process the same full ``u0_batch``; each host computes its own
-    slice. The result is a global array: read it on every host with
-    ``jax.experimental.multihost_utils.process_allgather(sol)``.
-
-    Args:
-        problem: the shared :class:`Problem`.
-        solver: the method, default :class:`ThetaFlow`.
-        u0_batch: initial controls, shape ``(B, *problem.u0.shape)``.
-        mesh: a mesh with a ``"batch"`` axis; default :func:`batch_mesh` over
-            all devices.
-        q0: initial states ``(B, n)``, optional.
-        gamma: decay rates ``(B,)``, optional.
-        chunk_size: as in :func:`solve_batch`, for each device's slice.
-
-    Returns:
-        The batched :class:`Solution`, sharded over the mesh's batch axis.
-    """
-    solver = ThetaFlow() if solver is None else solver
-    check_entry(problem, solver)
-    mesh = batch_mesh() if mesh is None else mesh
-    if BATCH_AXIS not in mesh.axis_names:
-        raise ValueError(f"mesh needs an axis named {BATCH_AXIS!r}; got {mesh.axis_names}")
-    args, size = _batched_args(problem, solver, u0_batch, q0, gamma, None)
-    if size is None:
-        raise ValueError("solve_sharded needs a batch: u0_batch, q0 or gamma")
-    num_devices = mesh.shape[BATCH_AXIS]
-    pad = -size % num_devices
-
-    def place(x, spec):
-        if pad and spec != P():
-            x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)
-        return jax.device_put(x, NamedSharding(mesh, spec))
-
-    args = jax.tree.map(lambda x: place(x, P(BATCH_AXIS)), args)
-    shared, static = eqx.partition((problem, solver), eqx.is_array)
-    problem, solver = eqx.combine(jax.tree.map(lambda x: place(x, P()), shared), static)
-    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
-        raise ValueError(f"chunk_size must be None or an int >= 1; got {chunk_size!r}")
-    out = _solve_sharded(problem, solver, args, mesh, chunk_size)
-    return take(out, slice(0, size)) if pad else out

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._checks import check_int
 from ._grid import TimeGrid
 
 
@@ -32,6 +33,24 @@ class AbstractControl(eqx.Module):
     @abc.abstractmethod
     def stage_values(self, p: Array, grid: TimeGrid) -> tuple[Array, Array]:
         """Control at the grid nodes ``(N+1, m)`` and at the midpoints ``(N, m)``."""
+
+    def stage_controls(self, p: Array, grid: TimeGrid) -> Array:
+        """The stage controls of every RK4 step, ``a_k = (u_k, u_{k+1/2}, u_{k+1})``,
+        shape ``(N, 3, m)``: all that the rollout of (1) sees of the control."""
+        return self.stage_controls_vjp(p, grid)[0]
+
+    def stage_controls_vjp(self, p: Array, grid: TimeGrid):
+        """``(a, pullback)``: :meth:`stage_controls` and its transpose, which maps
+        gradients with respect to the stage controls ``(N, 3, m)`` to ``p``'s."""
+        (nodes, mids), vjp = jax.vjp(lambda p_: self.stage_values(p_, grid), p)
+        a = jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
+
+        def pullback(ga: Array) -> Array:
+            # Nodes k and k+1 are the first and last stage of step k.
+            g_nodes = jnp.zeros_like(nodes).at[:-1].add(ga[:, 0]).at[1:].add(ga[:, 2])
+            return vjp((g_nodes, ga[:, 1]))[0]
+
+        return a, pullback
 
     @abc.abstractmethod
     def evaluate(self, p: Array, t: Float[Array, ""], grid: TimeGrid) -> Array:
@@ -64,13 +83,31 @@ class SampledControl(AbstractControl):
     ``p`` has shape ``(N + 1, m)``. The mass matrix is the lumped (trapezoid)
     one, ``diag(h/2, h, ..., h, h/2)``, so ``alpha`` at node k is
     ``g_k / w_k``.
+
+    Every step's stage controls depend only on the two samples of its
+    interval; :meth:`interval_stages` and :meth:`interval_jacobians` say how,
+    and are what the stage-wise (Riccati) solvers build on.
     """
 
     def num_params(self, grid):
         return grid.num_steps + 1
 
     def stage_values(self, p, grid):
-        return p, 0.5 * (p[:-1] + p[1:])
+        return p, self.interval_stages(p[:-1], p[1:])[..., 1, :]
+
+    def interval_stages(self, u_k: Array, u_next: Array) -> Array:
+        """Stage controls ``(..., 3, m)`` of steps whose samples are ``u_k`` and ``u_{k+1}``:
+        ``(u_k, (u_k + u_{k+1}) / 2, u_{k+1})`` (linear interpolation)."""
+        return jnp.stack([u_k, 0.5 * (u_k + u_next), u_next], axis=-2)
+
+    def interval_jacobians(self, Fa: Array) -> tuple[Array, Array]:
+        """Map a step's stage-control Jacobian ``Fa`` ``(N, n, 3, m)`` onto its samples.
+
+        Returns ``(P, Q)``, each ``(N, n, m)``, with
+        ``dq_{k+1} = ... + P_k du_k + Q_k du_{k+1}``: the chain rule through
+        :meth:`interval_stages` (the midpoint stage is shared half and half).
+        """
+        return Fa[:, :, 0] + 0.5 * Fa[:, :, 1], Fa[:, :, 2] + 0.5 * Fa[:, :, 1]
 
     def evaluate(self, p, t, grid):
         return jax.vmap(lambda col: jnp.interp(t, grid.ts, col), in_axes=1)(p)
@@ -116,6 +153,9 @@ class LegendreControl(_BasisControl):
 
     degree: int = eqx.field(static=True, default=8)
 
+    def __check_init__(self):
+        check_int("degree", self.degree, low=0)
+
     def num_params(self, grid):
         return self.degree + 1
 
@@ -138,6 +178,9 @@ class FourierControl(_BasisControl):
     """
 
     harmonics: int = eqx.field(static=True, default=4)
+
+    def __check_init__(self):
+        check_int("harmonics", self.harmonics, low=0)
 
     def num_params(self, grid):
         return 2 * self.harmonics + 1

@@ -48,19 +48,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._base import AbstractSolver
-from ._flow import build_solution
-from ._integrate import RK4, AbstractIntegrator
-from ._jacobian import Linearisation
-from ._methods.gauss_newton import LevenbergMarquardt, conjugate_gradient
-from ._problem import Problem
-from ._solution import Solution
-from ._validate import check_entry, check_initial_control
-
-
-def _integrator(solver: AbstractSolver) -> AbstractIntegrator:
-    # The stationarity condition must be that of the objective the solver minimised.
-    return getattr(solver, "integrator", None) or RK4()
+from ._integrate import AbstractIntegrator
+from ._linalg import conjugate_gradient
+from ._problem import Problem, check_initial_control
+from ._solution import Solution, build_solution
+from ._solve import check_entry
+from ._solver import AbstractSolver, LevenbergMarquardt
 
 
 def _objective(problem: Problem, integrator: AbstractIntegrator, p: Array) -> Array:
@@ -91,7 +84,7 @@ def _argmin_bwd(p_star, grad_sol, perturbed, problem, solver, p0, rtol, max_iter
     p_bar = grad_sol.control
     if p_bar is None:  # only non-control outputs were differentiated (they carry none)
         return jax.tree_util.tree_map(lambda _: None, perturbed)
-    integrator = _integrator(solver)
+    integrator = solver.integrator
     # H v by forward-over-reverse; linearise once so every CG step reuses the primal.
     _, hvp = jax.linearize(lambda p: _stationarity(problem, integrator, p), p_star)
     # Precondition by M^{-1}, the Riesz map of the control's L2 geometry: the Hessian of
@@ -113,22 +106,24 @@ def _implicit_solve(problem, solver, p0, rtol, max_iter):
     # Everything that depends on p* is recomputed from it by ordinary JAX code, so a
     # gradient flows both through p*(φ) (the custom VJP) and through the explicit
     # dependence on φ (e.g. l1, l2 in the output (21), or y_d in the error).
-    integrator = _integrator(solver)
+    integrator = solver.integrator
     e, states = integrator.errors(problem, p)
-    lin = Linearisation(errors=e, jacobian=None, alpha=None, gram=None, states=states)
     rest = jax.lax.stop_gradient(sol)
     return build_solution(
         problem,
         p,
-        lin,
-        theta=rest.theta,
+        e,
+        states,
+        progress=rest.progress,
         error_history=rest.error_history,
         error_initial=rest.error_initial,
-        theta_final=rest.theta_final,
+        progress_final=rest.progress_final,
         status=rest.status,
+        reason=rest.reason,
         num_steps=rest.num_steps,
         num_rejected=rest.num_rejected,
         num_evaluations=rest.num_evaluations,
+        progress_label=sol.progress_label,
     )
 
 

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._checks import check_choice, check_int, check_positive
 from ._problem import Problem
 
 
@@ -46,6 +47,11 @@ class AbstractIntegrator(eqx.Module):
     @abc.abstractmethod
     def rollout(self, problem: Problem, p: Array) -> Array:
         """States at the grid nodes, shape ``(N + 1, n)``."""
+
+    @property
+    def has_structured_adjoint(self) -> bool:
+        """Whether :meth:`sample_jacobians` (per-step Jacobians on the grid) is available."""
+        return False
 
     def errors(self, problem: Problem, p: Array) -> tuple[Array, Array]:
         """``(e_T, states)``: the task-map errors ``(s,)`` (control penalty
@@ -69,12 +75,6 @@ class AbstractIntegrator(eqx.Module):
         e, pullback, states = jax.vjp(lambda p_: self.errors(problem, p_), p, has_aux=True)
         (J,) = jax.vmap(pullback)(jnp.eye(e.shape[0], dtype=e.dtype))
         return e, J, states
-
-
-def _stage_controls(problem: Problem, p: Array) -> Array:
-    """Per-step control triples ``(u_k, u_{k+1/2}, u_{k+1})``, shape ``(N, 3, m)``."""
-    nodes, mids = problem.control.stage_values(p, problem.grid)
-    return jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
 
 
 def _rk4_step_stages(system, h, q, a):
@@ -143,18 +143,28 @@ class RK4(AbstractIntegrator):
     )
     jacobian: Literal["auto", "fwd", "rev"] = eqx.field(static=True, default="auto")
 
-    def _step(self, problem):
+    def __check_init__(self):
+        check_choice("adjoint", self.adjoint, ("structured", "autodiff", "checkpoint"))
+        check_choice("jacobian", self.jacobian, ("auto", "fwd", "rev"))
+
+    def step_function(self, problem: Problem):
+        """``(q_k, a_k) -> q_{k+1}``: one RK4 step of (1) (``a_k`` the stage controls)."""
         step = jax.tree_util.Partial(_rk4_step, problem.system, problem.grid.step)
         return jax.checkpoint(step) if self.adjoint == "checkpoint" else step
 
+    @property
+    def has_structured_adjoint(self) -> bool:
+        """Whether the per-step Jacobians are available (what the Riccati solvers build on)."""
+        return self.adjoint == "structured"
+
     def rollout(self, problem, p):
-        step = self._step(problem)
+        step = self.step_function(problem)
 
         def body(q, a):
             q_next = step(q, a)
             return q_next, q_next
 
-        _, qs = jax.lax.scan(body, problem.q0, _stage_controls(problem, p))
+        _, qs = jax.lax.scan(body, problem.q0, problem.control.stage_controls(p, problem.grid))
         return jnp.concatenate([problem.q0[None], qs], axis=0)
 
     def rollout_stages(self, problem: Problem, p: Array) -> tuple[Array, Array]:
@@ -166,7 +176,7 @@ class RK4(AbstractIntegrator):
             # One stacked row per step keeps the loop body small (see the module docstring).
             return q_next, jnp.stack([q_next, z2, z3, z4])
 
-        _, rows = jax.lax.scan(body, problem.q0, _stage_controls(problem, p))
+        _, rows = jax.lax.scan(body, problem.q0, problem.control.stage_controls(p, problem.grid))
         states = jnp.concatenate([problem.q0[None], rows[:, 0]], axis=0)
         return states, jnp.concatenate([states[:-1, None], rows[:, 1:]], axis=1)
 
@@ -199,12 +209,26 @@ class RK4(AbstractIntegrator):
 
         return jax.vmap(one)(stages, a)
 
+    def sample_jacobians(
+        self, problem: Problem, states: Array, p: Array, stages: Array | None = None
+    ) -> tuple[Array, Array, Array]:
+        """The linearised step on the control's samples: ``(F, P, Q)`` with
+        ``dq_{k+1} = F_k dq_k + P_k du_k + Q_k du_{k+1}`` (the sampled form of (3)).
+
+        Needs a control whose steps depend on their interval's two samples only
+        (``interval_jacobians``, e.g. :class:`~trajrep.SampledControl`);
+        ``states`` may be shooting states (``(N + 1, n)``, not a rollout of ``p``).
+        """
+        a = problem.control.stage_controls(p, problem.grid)
+        Fq, Fa = self.step_jacobians(problem, states, a, stages)
+        P, Q = problem.control.interval_jacobians(Fa)
+        return Fq, P, Q
+
     def errors_and_jacobian(self, problem, p):
         if self.adjoint != "structured":
             return super().errors_and_jacobian(problem, p)
         system, task, grid = problem.system, problem.task, problem.grid
-        (nodes, mids), pullback = jax.vjp(lambda p_: problem.control.stage_values(p_, grid), p)
-        a = jnp.stack([nodes[:-1], mids, nodes[1:]], axis=1)
+        a, pullback = problem.control.stage_controls_vjp(p, grid)
         states, stages = self.rollout_stages(problem, p)
         Fq, Fa = self.step_jacobians(problem, states, a, stages)
 
@@ -215,11 +239,7 @@ class RK4(AbstractIntegrator):
         e, cost_pullback = jax.vjp(errors_of_states, states)
         (Lq,) = jax.vmap(cost_pullback)(jnp.eye(e.shape[0], dtype=e.dtype))  # (s, N+1, n)
         ga = stage_gradients(Fq, Fa, jnp.swapaxes(Lq, 0, 1))  # (N, s, 3, m)
-        s = e.shape[0]
-        g_nodes = jnp.zeros((grid.num_steps + 1, s, nodes.shape[-1]), e.dtype)
-        g_nodes = g_nodes.at[:-1].add(ga[:, :, 0]).at[1:].add(ga[:, :, 2])
-        g_mids = ga[:, :, 1]
-        (J,) = jax.vmap(lambda gn, gm: pullback((gn, gm)), in_axes=(1, 1))(g_nodes, g_mids)
+        J = jax.vmap(pullback, in_axes=1)(ga)
         pen, g_pen = jax.value_and_grad(task.penalty)(p, problem.control, grid)
         return e + pen, J + g_pen[None], states
 
@@ -289,6 +309,17 @@ class DiffraxIntegrator(AbstractIntegrator):
     max_steps: int = eqx.field(static=True, default=65536)
     substeps: int = eqx.field(static=True, default=1)
     declare_kinks: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        if not isinstance(self.solver, diffrax.AbstractSolver):
+            raise TypeError(
+                "solver must be a diffrax solver (e.g. diffrax.Tsit5()); "
+                f"got {type(self.solver).__name__}"
+            )
+        check_positive("rtol", self.rtol, optional="fixed steps on the grid")
+        check_positive("atol", self.atol, optional="atol = rtol")
+        check_int("max_steps", self.max_steps)
+        check_int("substeps", self.substeps)
 
     def rollout(self, problem, p):
         system, control, grid = problem.system, problem.control, problem.grid

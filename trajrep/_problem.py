@@ -1,18 +1,31 @@
-"""A trajectory reproduction / tracking problem (paper, Sec. 2)."""
+"""A trajectory reproduction / tracking problem (paper, Sec. 2), and its checks.
+
+:meth:`Problem.check` is cheap (shape evaluation, no solve) and every entry
+point calls it again, so that a problem changed with ``equinox.tree_at`` (how
+users batch and co-design, bypassing ``__init__``) gets the same message as a
+freshly built one instead of a broadcasting error from inside JAX.
+"""
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
+from ._checks import as_real_array, check_finite, check_number, is_concrete
 from ._control import AbstractControl, SampledControl
 from ._grid import TimeGrid
 from ._system import ControlAffineSystem
 from ._task import AbstractTaskMap
+
+# Times (as fractions of T) where a callable weight W(t) is evaluated eagerly:
+# a cheap spot check of positivity, not a proof.
+_WEIGHT_PROBES = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
 class Problem(eqx.Module):
@@ -26,6 +39,10 @@ class Problem(eqx.Module):
             representation ``control`` (a callable ``t -> u(t)`` is projected).
         grid: the time grid (horizon ``T`` and ``N`` intervals).
         control: the control representation (default: sampled on the grid).
+
+    Raises:
+        TypeError: a part of the wrong kind (not a system, not an int ``N``...).
+        ValueError: a part of the right kind with a bad value or shape.
     """
 
     system: ControlAffineSystem
@@ -45,10 +62,14 @@ class Problem(eqx.Module):
         num_steps: int = 500,
         control: AbstractControl | None = None,
     ):
-        from ._validate import check_problem_inputs
-
         control = SampledControl() if control is None else control
-        grid = check_problem_inputs(system, horizon, num_steps, task=task, control=control)
+        _check_parts(system, task, control)
+        if not isinstance(num_steps, numbers.Integral) or isinstance(num_steps, bool):
+            raise TypeError(f"num_steps (N) must be an int >= 2; got {num_steps!r}")
+        if num_steps < 2:
+            raise ValueError(f"num_steps (N) must be an int >= 2; got {num_steps}")
+        check_number("horizon (T)", horizon, low=0.0, expect="a finite number > 0")
+        grid = TimeGrid(horizon, int(num_steps))
         self.system = system
         self.task = task
         self.grid = grid
@@ -61,7 +82,37 @@ class Problem(eqx.Module):
                 raise ValueError(f"u0(t) must return shape ({m},) (control_dim m); got {out.shape}")
             u0 = control.project(u0, grid, m)
         self.u0 = _as_real_array("u0", u0)
-        check_problem_inputs(system, horizon, num_steps, problem=self)
+        self.check()
+
+    def check(self) -> None:
+        """Check the parts' kinds, the shapes of ``q0``, ``u0`` and of the system's
+        functions, the desired output, the weights and finiteness; skips traced values.
+
+        Raises:
+            TypeError, ValueError: naming the part, what was expected and what was given.
+        """
+        system, grid = self.system, self.grid
+        _check_parts(system, self.task, self.control)
+        n, m = system.state_dim, system.control_dim
+        name = type(system).__name__
+        if jnp.shape(self.q0) != (n,):
+            raise ValueError(
+                f"q0 must have shape ({n},) (state_dim of {name}); got shape {jnp.shape(self.q0)}"
+            )
+        P = self.control.num_params(grid)
+        if jnp.shape(self.u0) != (P, m):
+            raise ValueError(
+                f"u0 must have shape ({P}, {m}) ({type(self.control).__name__} on "
+                f"N={grid.num_steps}, control_dim m={m}); got shape {jnp.shape(self.u0)}"
+            )
+        check_number("horizon (T)", grid.horizon, low=0.0, expect="a finite number > 0")
+        check_finite("q0", self.q0)
+        check_finite("u0", self.u0)
+        dtype = jnp.result_type(self.q0)
+        _check_system_shapes(system, dtype)
+        r = system.output_dim
+        _check_desired(self.task.desired, r, dtype)
+        _check_weights(self.task.weights, r, grid, dtype)
 
     @property
     def num_components(self) -> int:
@@ -73,8 +124,114 @@ class Problem(eqx.Module):
         return self.control.stage_values(p, self.grid)[0]
 
 
+def check_initial_control(problem: Problem, u0) -> Array:
+    """Validate an initial control given to an entry point (shape of ``problem.u0``)."""
+    as_real_array("u0", u0)
+    u0 = jnp.asarray(u0, dtype=problem.u0.dtype)
+    if u0.shape != problem.u0.shape:
+        raise ValueError(
+            f"u0 must have the shape of problem.u0, {problem.u0.shape}; got shape {u0.shape}"
+        )
+    check_finite("u0", u0)
+    return u0
+
+
 def _as_real_array(name: str, x) -> Array:
     try:
         return jnp.asarray(x, dtype=jnp.result_type(float))
     except (TypeError, ValueError) as err:
         raise TypeError(f"{name} must be an array of real numbers; got {x!r}") from err
+
+
+def _check_parts(system, task, control) -> None:
+    if not isinstance(system, ControlAffineSystem):
+        raise TypeError(
+            "system must be a trajrep.ControlAffineSystem (subclass it or use "
+            f"trajrep.FunctionSystem); got {type(system).__name__}"
+        )
+    for dim in ("state_dim", "control_dim"):
+        d = getattr(system, dim)
+        if not isinstance(d, numbers.Integral) or isinstance(d, bool) or d < 1:
+            raise ValueError(f"{type(system).__name__}.{dim} must be an int >= 1; got {d!r}")
+    if not isinstance(task, AbstractTaskMap):
+        raise TypeError(
+            "task must be a trajrep task map (ScalarTaskMap or VectorTaskMap); "
+            f"got {type(task).__name__}"
+        )
+    task.check()
+    if not isinstance(control, AbstractControl):
+        raise TypeError(
+            "control must be a trajrep control representation (SampledControl, "
+            f"LegendreControl, FourierControl); got {type(control).__name__}"
+        )
+
+
+def _eval_shape(label: str, fn, *args):
+    # A function that cannot even be traced would otherwise surface as a
+    # traceback from deep inside the solve; name the culprit here instead.
+    try:
+        return jax.eval_shape(fn, *args)
+    except Exception as err:
+        shapes = ", ".join(f"shape {a.shape} {a.dtype}" for a in args)
+        raise TypeError(f"{label} failed when called on an array of {shapes}: {err}") from err
+
+
+def _check_system_shapes(system, dtype) -> None:
+    n, m = system.state_dim, system.control_dim
+    q = jax.ShapeDtypeStruct((n,), dtype)
+    name = type(system).__name__
+    for method, expected in (("drift", (n,)), ("control_matrix", (n, m))):
+        got = _eval_shape(f"{name}.{method}(q)", getattr(system, method), q)
+        if not hasattr(got, "shape"):
+            raise TypeError(
+                f"{name}.{method}(q) must return an array of shape {expected}; got {got}"
+            )
+        if got.shape != expected:
+            raise ValueError(
+                f"{name}.{method}(q) must return shape {expected} (n={n}, m={m}); "
+                f"got shape {got.shape}"
+            )
+    got = _eval_shape(f"{name}.output(q)", system.output, q)
+    if not hasattr(got, "shape") or len(got.shape) != 1 or got.shape[0] < 1:
+        raise ValueError(
+            f"{name}.output(q) must return a vector of shape (r,); got {getattr(got, 'shape', got)}"
+        )
+
+
+def _check_desired(desired, r: int, dtype) -> None:
+    if not callable(desired):
+        raise TypeError(f"the desired output y_d must be a function t -> (r,); got {desired!r}")
+    yd = _eval_shape("the desired output y_d(t)", desired, jax.ShapeDtypeStruct((), dtype))
+    if getattr(yd, "shape", None) != (r,):
+        raise ValueError(
+            f"the desired output y_d(t) must have shape ({r},), the system's output "
+            f"dimension r; got {getattr(yd, 'shape', yd)}"
+        )
+
+
+def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:
+    expect = "finite and > 0"
+    if callable(w):
+        out = _eval_shape("weights W(t)", w, jax.ShapeDtypeStruct((), dtype))
+        if getattr(out, "shape", None) not in ((), (r,)):
+            raise ValueError(
+                f"weights W(t) must return a scalar or shape ({r},); "
+                f"got {getattr(out, 'shape', out)}"
+            )
+        if not (is_concrete(grid.horizon) and is_concrete(w)):
+            return
+        ts = np.asarray(_WEIGHT_PROBES) * float(grid.horizon)
+        try:
+            values = np.asarray(jax.vmap(w)(jnp.asarray(ts, dtype=dtype)))
+        except Exception:  # not vmappable eagerly (e.g. Python control flow): skip the spot check
+            return
+        if not np.all(np.isfinite(values)) or not np.all(values > 0):
+            raise ValueError(f"weights W(t) must be {expect}; got W({ts.tolist()}) = {values!r}")
+        return
+    a = as_real_array("weights", w)
+    if a is None:
+        return
+    if a.shape not in ((), (r,)):
+        raise ValueError(f"weights must be a scalar or shape ({r},); got shape {a.shape}")
+    if not np.all(np.isfinite(a)) or not np.all(a > 0):
+        raise ValueError(f"weights must be {expect}; got {w!r}")

@@ -1,42 +1,130 @@
-"""The result pytree of :func:`trajrep.solve` and its status codes."""
+"""The result pytree of :func:`trajrep.solve`: statuses, the stop rule that fired, the solution.
+
+Two codes say how a solve ended. :class:`Status` is the outcome a program
+branches on (converged, saturated, stalled, out of budget, diverged);
+:class:`StopReason` is the rule that fired, finer and with a message (which
+convergence test, which saturation rule, which budget). Both are int32 arrays
+in :class:`Solution`, so they survive ``jax.jit`` and ``jax.vmap``.
+"""
 
 from __future__ import annotations
 
 import enum
 
 import equinox as eqx
+import jax
 import numpy as np
 from jaxtyping import Array, Float, Int
 
 
 class Status(enum.IntEnum):
-    """How a solve ended. Stored as an int32 array in :class:`Solution`, so that it
-    survives ``jax.jit`` and ``jax.vmap``; compare with ``sol.status == Status.CONVERGED``.
-    """
+    """How a solve ended. Compare with ``sol.status == Status.CONVERGED``."""
 
     CONVERGED = 0
-    """The target error was reached."""
+    """A convergence test passed (``sol.reason`` says which)."""
     SATURATED = 1
-    """The error stopped falling: the damped flow realised less than ``saturation * gamma``."""
+    """The error stopped falling at the rate of the decay law (11): a plateau ``e* > 0``."""
     MAX_STEPS = 2
-    """The step budget (``max_steps``) was used up."""
+    """The step or iteration budget (``max_steps``) was used up."""
     DIVERGED = 3
-    """Non-finite values (or an exploding error) appeared in the rollout, ``alpha`` or ``e_T``."""
+    """Non-finite values, or an error that grew past ``divergence`` times its initial value."""
     THETA_MAX = 4
-    """The flow ran to ``theta_max`` without meeting another stop rule."""
+    """The θ-flow ran to ``theta_max`` without meeting another stop rule."""
+    STALLED = 5
+    """The method could not make progress: the adaptive Δθ fell below its floor, or the
+    damping of an iterative method exceeded its limit (no step lowers the objective)."""
 
     @property
     def message(self) -> str:
-        return _MESSAGES[self]
+        return _STATUS_MESSAGES[self]
+
+    @property
+    def successful(self) -> bool:
+        """Converged, or saturated at the plateau (the end of a tracking problem)."""
+        return self in (Status.CONVERGED, Status.SATURATED)
 
 
-_MESSAGES = {
-    Status.CONVERGED: "target error reached",
-    Status.SATURATED: "error saturated (stopped falling)",
+_STATUS_MESSAGES = {
+    Status.CONVERGED: "converged",
+    Status.SATURATED: "error saturated (stopped following the decay law)",
     Status.MAX_STEPS: "step budget used",
-    Status.DIVERGED: "non-finite values or exploding error (diverged)",
+    Status.DIVERGED: "diverged",
     Status.THETA_MAX: "reached theta_max",
+    Status.STALLED: "stalled (no further progress possible)",
 }
+
+
+class StopReason(enum.IntEnum):
+    """The stop rule that ended a solve; each belongs to one :class:`Status`."""
+
+    TARGET = 0
+    GRADIENT = 1
+    DECREASE = 2
+    STEP = 3
+    RATE = 4
+    LAW = 5
+    STEP_FLOOR = 6
+    DAMPING = 7
+    BUDGET = 8
+    HORIZON = 9
+    NONFINITE = 10
+    GROWTH = 11
+    INTEGRATOR = 12
+
+    @property
+    def status(self) -> Status:
+        return _REASONS[self][0]
+
+    @property
+    def message(self) -> str:
+        return _REASONS[self][1]
+
+
+_REASONS = {
+    StopReason.TARGET: (Status.CONVERGED, "the error fell below the target"),
+    StopReason.GRADIENT: (
+        Status.CONVERGED,
+        "the gradient's dual L2 norm fell below gtol times its initial value",
+    ),
+    StopReason.DECREASE: (
+        Status.CONVERGED,
+        "an accepted step changed the objective by less than ftol times its value",
+    ),
+    StopReason.STEP: (Status.CONVERGED, "an accepted step was shorter than xtol (relative)"),
+    StopReason.RATE: (
+        Status.SATURATED,
+        "the damped flow realised less than saturation times the decay rate gamma",
+    ),
+    StopReason.LAW: (
+        Status.SATURATED,
+        "e_T lagged the decay law e_T(0) exp(-gamma theta) by more than law_tolerance",
+    ),
+    StopReason.STEP_FLOOR: (
+        Status.STALLED,
+        "the adaptive theta-step had to fall below dtheta_min / gamma (the flow turned stiff)",
+    ),
+    StopReason.DAMPING: (
+        Status.STALLED,
+        "the damping exceeded max_damping: no step lowers the objective any more",
+    ),
+    StopReason.BUDGET: (Status.MAX_STEPS, "the budget of max_steps steps was used up"),
+    StopReason.HORIZON: (Status.THETA_MAX, "the flow reached theta_max"),
+    StopReason.NONFINITE: (Status.DIVERGED, "non-finite values in the rollout, alpha or e_T"),
+    StopReason.GROWTH: (
+        Status.DIVERGED,
+        "the error grew past divergence times its initial value",
+    ),
+    StopReason.INTEGRATOR: (Status.DIVERGED, "the theta integrator failed"),
+}
+
+RUNNING = -1
+"""The reason code of a loop that has not stopped yet."""
+
+
+def status_of(reason: Array) -> Array:
+    """The :class:`Status` codes of :class:`StopReason` codes (traceable)."""
+    table = np.asarray([_REASONS[r][0] for r in StopReason], dtype=np.int32)
+    return jax.numpy.asarray(table)[reason]
 
 
 class Solution(eqx.Module):
@@ -44,24 +132,29 @@ class Solution(eqx.Module):
     padded with ``inf`` past ``num_steps``, so that solutions can be batched.
 
     Attributes:
-        theta: θ at the saved points (θ = 0 first).
-        error_history: ``e_T`` at those points, shape ``(max_steps + 1, s)``.
+        progress: where the history was saved: θ for the θ-flow, the
+            iteration number for iterative methods (``progress_label`` says
+            which); ``0`` first.
+        error_history: the objective at those points, ``(max_steps + 1, s)``
+            (``e_T`` for the θ-flow; the scalar objective for iterative methods).
         control: final control parameters ``p`` (the representation's vector).
         controls: the final control at the grid nodes, ``(N + 1, m)``.
         ts: the grid nodes, ``(N + 1,)``.
         states: the state trajectory ``q(t_k)`` under the final control.
         outputs: the output ``y(t_k)``.
         desired: the desired output ``y_d(t_k)``.
-        error_initial, error_final: ``e_T`` at θ = 0 and at the end, ``(s,)``
+        error_initial, error_final: ``e_T`` at the start and at the end, ``(s,)``
             (with the task map's control penalty, if it has one).
         tracking_error_final: the tracking part of ``error_final`` alone.
-        theta_final: θ where the solve ended.
+        progress_final: θ where the flow ended, or the number of iterations.
         status: a :class:`Status` code (int32).
-        num_steps: accepted θ-steps; num_rejected: rejected ones.
-        num_evaluations: evaluations of rollout + ``alpha`` + pseudo-inverse.
+        reason: the :class:`StopReason` code of the rule that fired (int32).
+        num_steps: accepted θ-steps or iterations; num_rejected: rejected ones.
+        num_evaluations: evaluations of rollout + derivative (+ pseudo-inverse or step).
+        progress_label: ``"theta"`` or ``"iteration"`` (static).
     """
 
-    theta: Float[Array, " H"]
+    progress: Float[Array, " H"]
     error_history: Float[Array, "H s"]
     control: Array
     controls: Array
@@ -72,19 +165,90 @@ class Solution(eqx.Module):
     error_initial: Array
     error_final: Array
     tracking_error_final: Array
-    theta_final: Array
+    progress_final: Array
     status: Int[Array, ""]
+    reason: Int[Array, ""]
     num_steps: Int[Array, ""]
     num_rejected: Int[Array, ""]
     num_evaluations: Int[Array, ""]
+    progress_label: str = eqx.field(static=True, default="theta")
+
+    @property
+    def theta(self) -> Array:
+        """θ at the saved points (θ-flow solutions only)."""
+        return self._theta_field(self.progress, "theta")
+
+    @property
+    def theta_final(self) -> Array:
+        """θ where the flow ended (θ-flow solutions only)."""
+        return self._theta_field(self.progress_final, "theta_final")
+
+    def _theta_field(self, value, name):
+        if self.progress_label != "theta":
+            raise AttributeError(
+                f"Solution.{name}: this solution comes from an iterative method, which has "
+                "iterations, not θ; use Solution.progress / Solution.progress_final"
+            )
+        return value
 
     def history(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(theta, e_T)`` as NumPy arrays without the padding (unbatched solutions)."""
-        theta = np.asarray(self.theta)
-        keep = np.isfinite(theta)
-        return theta[keep], np.asarray(self.error_history)[keep]
+        """``(progress, objective)`` as NumPy arrays without the padding (unbatched solutions)."""
+        x = np.asarray(self.progress)
+        keep = np.isfinite(x)
+        return x[keep], np.asarray(self.error_history)[keep]
 
     @property
     def status_name(self) -> str:
         """The status as a name, e.g. ``"converged"`` (unbatched solutions)."""
         return Status(int(self.status)).name.lower()
+
+    @property
+    def reason_name(self) -> str:
+        """The stop rule as a name, e.g. ``"gradient"`` (unbatched solutions)."""
+        return StopReason(int(self.reason)).name.lower()
+
+    @property
+    def message(self) -> str:
+        """What happened, in words: the status and the rule that fired (unbatched solutions)."""
+        reason = StopReason(int(self.reason))
+        return f"{Status(int(self.status)).message}: {reason.message}"
+
+    def __repr__(self) -> str:
+        try:
+            s = np.asarray(self.status)
+            if s.ndim == 0:
+                e0 = np.sum(np.asarray(self.error_initial))
+                e1 = np.sum(np.asarray(self.error_final))
+                return (
+                    f"Solution({self.status_name} [{self.reason_name}], e_T {e0:.4g} -> "
+                    f"{e1:.4g}, {self.progress_label} {float(self.progress_final):.4g}, "
+                    f"{int(self.num_steps)} steps, {int(self.num_rejected)} rejected, "
+                    f"{int(self.num_evaluations)} evaluations)"
+                )
+            return f"Solution(batch of {s.size}, statuses {np.bincount(s.ravel()).tolist()})"
+        except Exception:  # traced or abstract: equinox's field view
+            return super().__repr__()
+
+
+def build_solution(problem, p: Array, errors: Array, states: Array, **fields) -> Solution:
+    """Assemble a :class:`Solution` from the final control ``p``, its errors ``e_T``
+    (penalty included) and states; ``fields`` give the rest (the record of the solve).
+
+    ``status`` is derived from ``reason`` when not given.
+    """
+    grid = problem.grid
+    outputs = jax.vmap(problem.system.output)(states)
+    desired = jax.vmap(problem.task.desired)(grid.ts)
+    if "status" not in fields:
+        fields["status"] = status_of(fields["reason"])
+    return Solution(
+        control=p,
+        controls=problem.control_values(p),
+        ts=grid.ts,
+        states=states,
+        outputs=outputs,
+        desired=desired,
+        error_final=errors,
+        tracking_error_final=errors - problem.task.penalty(p, problem.control, grid),
+        **fields,
+    )

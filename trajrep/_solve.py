@@ -1,15 +1,40 @@
-"""The one entry point, :func:`trajrep.solve`."""
+"""The one entry point, :func:`trajrep.solve`, and the checks every entry point starts with."""
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._base import AbstractSolver
-from ._flow import ThetaFlow
-from ._problem import Problem
-from ._solution import Solution, Status
-from ._validate import check_entry, check_initial_control
+from ._checks import recheck
+from ._problem import Problem, check_initial_control
+from ._solution import Solution, Status, StopReason
+from ._solver import AbstractSolver, ThetaFlow
+
+
+def check_entry(problem: Problem, solver: AbstractSolver, *, batched_problem: bool = False):
+    """The checks of every public entry point (solve, solve_batch, implicit_solve, ...),
+    before anything is traced: the kinds of ``problem`` and ``solver``, the problem's
+    shapes and finiteness, the solver's options, and whether it applies to the problem.
+
+    They run on every call (cheaply: shape evaluation, no solve), so that a problem or
+    solver changed with ``equinox.tree_at`` gets the same messages as a fresh one.
+    ``batched_problem``: the problem's arrays carry a leading batch axis (member 0 is checked).
+    """
+    if not isinstance(problem, Problem):
+        raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
+    if not isinstance(solver, AbstractSolver):
+        raise TypeError(
+            f"solver must be a trajrep solver (e.g. trajrep.ThetaFlow); got {type(solver).__name__}"
+        )
+    member = problem
+    if batched_problem:
+        dynamic, static = eqx.partition(problem, eqx.is_array)
+        member = eqx.combine(jax.tree.map(lambda x: x[0] if x.ndim else x, dynamic), static)
+    member.check()
+    recheck(solver)
+    solver.check(member)
 
 
 def solve(
@@ -26,13 +51,19 @@ def solve(
         solver: the method; default :class:`ThetaFlow` (the paper's θ-flow (13)).
         u0: initial control parameters, overriding ``problem.u0`` (shape of
             ``problem.u0``). Batch over it with ``jax.vmap``.
-        throw: raise an error if the solve ends as ``DIVERGED`` (inside jit,
-            through ``equinox.error_if``) instead of only reporting the status.
+        throw: raise an error (inside jit, through ``equinox``'s runtime errors)
+            when the solve does not succeed, i.e. ends neither ``CONVERGED`` nor
+            ``SATURATED``; the message names the stop rule that fired.
 
     Returns:
-        A :class:`Solution` pytree. The whole solve runs under one
+        A :class:`Solution` pytree; ``sol.status``, ``sol.reason`` and
+        ``sol.message`` say how it ended. The whole solve runs under one
         ``equinox.filter_jit``; calling again with arrays of the same shapes
         reuses the compiled code.
+
+    Raises:
+        TypeError, ValueError: bad input, before anything is traced, naming the
+            parameter, what was expected and what was given.
     """
     solver = ThetaFlow() if solver is None else solver
     check_entry(problem, solver)
@@ -40,12 +71,20 @@ def solve(
     return _solve(problem, solver, p0, throw)
 
 
+_ERRORS = tuple(
+    f"trajrep.solve: the solve ended {r.status.name.lower()}: {r.message}" for r in StopReason
+)
+
+
+def raise_unless_successful(sol: Solution) -> Solution:
+    """``sol`` with a runtime error attached that fires unless it converged or saturated."""
+    failed = (sol.status != Status.CONVERGED) & (sol.status != Status.SATURATED)
+    index = jnp.clip(sol.reason, 0, len(_ERRORS) - 1)
+    status = eqx.branched_error_if(sol.status, failed, index, _ERRORS)
+    return eqx.tree_at(lambda s: s.status, sol, status)
+
+
 @eqx.filter_jit
 def _solve(problem, solver, p0, throw):
     sol = solver.run(problem, p0)
-    if throw:
-        status = eqx.error_if(
-            sol.status, sol.status == Status.DIVERGED, "trajrep.solve: the flow diverged"
-        )
-        sol = eqx.tree_at(lambda s: s.status, sol, status)
-    return sol
+    return raise_unless_successful(sol) if throw else sol

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
+
+from ._checks import check_nonnegative, is_concrete
 
 
 class AbstractTaskMap(eqx.Module):
@@ -30,12 +33,23 @@ class AbstractTaskMap(eqx.Module):
     control_penalty: float | Array = 0.0
     rate_penalty: float | Array = 0.0
 
+    def __check_init__(self):
+        self.check()
+
+    def check(self) -> None:
+        """The penalties are finite numbers >= 0 (skipped when traced)."""
+        for name in ("control_penalty", "rate_penalty"):
+            check_nonnegative(name, getattr(self, name))
+
     def weight(self, t: Float[Array, ""], r: int) -> Float[Array, " r"]:
         w = self.weights(t) if callable(self.weights) else self.weights
         return jnp.broadcast_to(jnp.asarray(w, dtype=jnp.result_type(float)), (r,))
 
     def residual(self, t, y) -> Float[Array, " r"]:
         return y - self.desired(t)
+
+    is_sum_of_squares: ClassVar[bool] = False
+    """Whether ``e_T`` is one scalar ``1/2 ||R||^2 + penalty`` (what least-squares solvers need)."""
 
     @abc.abstractmethod
     def num_components(self, output_dim: int) -> int:
@@ -60,6 +74,8 @@ class AbstractTaskMap(eqx.Module):
 class ScalarTaskMap(AbstractTaskMap):
     """K1 (6): ``e_T = 1/2 int (y - y_d)^T W (y - y_d) dt``, one component."""
 
+    is_sum_of_squares: ClassVar[bool] = True
+
     def num_components(self, output_dim):
         return 1
 
@@ -70,6 +86,17 @@ class ScalarTaskMap(AbstractTaskMap):
 
 class VectorTaskMap(AbstractTaskMap):
     """K2: ``e_T,i = 1/2 int w_i (y_i - y_d,i)^2 dt``, one component per output."""
+
+    def check(self) -> None:
+        super().check()
+        for name in ("control_penalty", "rate_penalty"):
+            value = getattr(self, name)
+            if is_concrete(value) and float(value) > 0:
+                raise ValueError(
+                    f"{name} applies to the scalar task map K1 (ScalarTaskMap); a "
+                    f"VectorTaskMap would add it to every component. Got {name}={value!r} "
+                    "on a VectorTaskMap"
+                )
 
     def num_components(self, output_dim):
         return output_dim

@@ -22,8 +22,8 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from ._control import AbstractControl
-from ._flow import ThetaFlow
 from ._problem import Problem
+from ._solver import ThetaFlow
 from ._task import ScalarTaskMap, VectorTaskMap
 from .systems import RRbarManipulator, Unicycle
 

@@ -17,14 +17,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optax
-from jaxtyping import Array
+from jaxtyping import Array, Int
 
-from .._base import AbstractSolver
+from .._checks import INTEGRATOR, check_instance, check_int, check_nonnegative, check_number
 from .._integrate import RK4, AbstractIntegrator
 from .._problem import Problem
-from .._solution import Solution, Status
-from ._loop import RUNNING as _RUNNING
-from ._loop import loop_solution
+from .._solution import RUNNING, StopReason
+from ._iterate import AbstractIterativeSolver, Report
 
 
 def _objective(problem: Problem, integrator: AbstractIntegrator):
@@ -50,7 +49,16 @@ def _objective(problem: Problem, integrator: AbstractIntegrator):
     return f, root
 
 
-class OptaxMinimiser(AbstractSolver):
+class _OptaxState(eqx.Module):
+    z: Array  # the iterate sqrt(M) p (kept, so that p is never converted back and forth)
+    opt_state: optax.OptState
+    value: Array  # the objective at the current control
+    value0: Array
+    gnorm0: Array
+    reason: Int[Array, ""]
+
+
+class OptaxMinimiser(AbstractIterativeSolver[_OptaxState]):
     """Minimise ``e_T`` (penalty included) with an optax optimiser in the L2 geometry.
 
     L-BFGS (``optax.lbfgs()``, with its zoom line search) is used as optax
@@ -58,6 +66,7 @@ class OptaxMinimiser(AbstractSolver):
     line search's state (``optax.value_and_grad_from_state``), and the line
     search receives the objective as ``value_fn``. Any other optimiser (e.g.
     ``optax.adam(1e-2)``) gets ``value_fn`` only if it asks for extra args.
+    The iterate is ``z = sqrt(M) p``; the reported control is ``p``.
 
     Attributes:
         optimizer: the optax ``GradientTransformation``; default ``optax.lbfgs()``.
@@ -79,74 +88,72 @@ class OptaxMinimiser(AbstractSolver):
     divergence: float = 1e3
     integrator: AbstractIntegrator = RK4()
 
+    def __check_init__(self):
+        if self.optimizer is not None and not isinstance(
+            self.optimizer, optax.GradientTransformation
+        ):
+            raise TypeError(
+                "optimizer must be an optax GradientTransformation (e.g. optax.lbfgs()); "
+                f"got {type(self.optimizer).__name__}"
+            )
+        check_int("max_steps", self.max_steps)
+        check_nonnegative("gtol", self.gtol)
+        check_nonnegative("ftol", self.ftol)
+        check_number("divergence", self.divergence, low=1.0, expect="a finite number > 1")
+        check_instance("integrator", self.integrator, AbstractIntegrator, INTEGRATOR)
+
     def _optimizer(self):
         opt = optax.lbfgs() if self.optimizer is None else self.optimizer
         # Plain transformations (Adam, ...) then accept and ignore value/grad/value_fn.
         return optax.with_extra_args_support(opt)
 
-    def run(self, problem: Problem, p0: Array) -> Solution:
-        opt = self._optimizer()
+    def init(self, problem, p0):
         f, root = _objective(problem, self.integrator)
-        dtype = p0.dtype
         z0 = p0 * root
         value0, grad0 = jax.value_and_grad(f)(z0)
-        gnorm0 = jnp.linalg.norm(grad0)
-        uses_state = _has_value_in_state(opt, z0)
-        monotone = uses_state
-        H = self.max_steps + 1
-        hist_t = jnp.full((H,), jnp.inf, dtype).at[0].set(0.0)
-        hist_e = jnp.full((H, 1), jnp.inf, dtype).at[0, 0].set(value0)
-        status0 = jnp.where(jnp.isfinite(value0), _RUNNING, Status.DIVERGED).astype(jnp.int32)
+        state = _OptaxState(
+            z0, self._optimizer().init(z0), value0, value0, jnp.linalg.norm(grad0),
+            jnp.asarray(RUNNING, jnp.int32),
+        )  # fmt: skip
+        return state, Report(value0, True, 1)
 
-        def value_and_grad(z, state):
-            if uses_state:
-                return optax.value_and_grad_from_state(f)(z, state=state)
-            return jax.value_and_grad(f)(z)
-
-        def cond(c):
-            return c[-1] == _RUNNING
-
-        def body(c):
-            z, state, value_prev, k, hist_t, hist_e, _ = c
-            value, grad = value_and_grad(z, state)
-            updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=f)
-            z = optax.apply_updates(z, updates)
-            k = k + 1
-            # The new value: from the line search's state when it has one (no extra rollout).
-            value_new = optax.tree.get(state, "value") if uses_state else f(z)
-            hist_t = hist_t.at[k].set(k.astype(dtype))
-            hist_e = hist_e.at[k, 0].set(value_new)
-            gnorm = jnp.linalg.norm(grad)
-            stalled = monotone & (jnp.abs(value - value_new) <= self.ftol * jnp.abs(value))
-            converged = (gnorm <= self.gtol * gnorm0) | stalled
-            bad = ~jnp.isfinite(value_new) | (value_new > self.divergence * value0)
-            status = jnp.where(
-                bad,
-                Status.DIVERGED,
-                jnp.where(
-                    converged,
-                    Status.CONVERGED,
-                    jnp.where(k >= self.max_steps, Status.MAX_STEPS, _RUNNING),
-                ),
-            ).astype(jnp.int32)
-            return z, state, value_new, k, hist_t, hist_e, status
-
-        init = (z0, opt.init(z0), value0, jnp.asarray(0, jnp.int32), hist_t, hist_e, status0)
-        z, state, _, k, hist_t, hist_e, status = jax.lax.while_loop(cond, body, init)
-        p = z / root
-        # One gradient per iteration plus the line-search trials (not counted separately).
-        return loop_solution(
-            problem,
-            self.integrator,
-            p,
-            value0=value0,
-            iterations=k,
-            accepted=k,
-            evaluations=k + 2,
-            history_iterations=hist_t,
-            history_values=hist_e,
-            status=status,
+    def step(self, problem, p, state):
+        opt = self._optimizer()
+        f, root = _objective(problem, self.integrator)
+        z = state.z
+        uses_state = _has_value_in_state(opt, z)
+        if uses_state:
+            value, grad = optax.value_and_grad_from_state(f)(z, state=state.opt_state)
+        else:
+            value, grad = jax.value_and_grad(f)(z)
+        updates, opt_state = opt.update(
+            grad, state.opt_state, z, value=value, grad=grad, value_fn=f
         )
+        z = optax.apply_updates(z, updates)
+        # The new value: from the line search's state when it has one (no extra rollout).
+        value_new = optax.tree.get(opt_state, "value") if uses_state else f(z)
+        gnorm = jnp.linalg.norm(grad)
+        monotone = uses_state
+        stalled = monotone & (jnp.abs(value - value_new) <= self.ftol * jnp.abs(value))
+        reason = jnp.select(
+            [
+                ~jnp.isfinite(value_new),
+                value_new > self.divergence * state.value0,
+                gnorm <= self.gtol * state.gnorm0,
+                stalled,
+            ],
+            [StopReason.NONFINITE, StopReason.GROWTH, StopReason.GRADIENT, StopReason.DECREASE],
+            default=RUNNING,
+        ).astype(jnp.int32)
+        state = _OptaxState(z, opt_state, value_new, state.value0, state.gnorm0, reason)
+        # One gradient per iteration plus the line-search trials (not counted separately).
+        return z / root, state, Report(value_new, True, 1)
+
+    def terminate(self, problem, p, state):
+        return state.reason != RUNNING, state.reason
+
+    def postprocess(self, problem, p, state):
+        return state.z / _objective(problem, self.integrator)[1]
 
 
 def _has_value_in_state(opt, z0) -> bool:

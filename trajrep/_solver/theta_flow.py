@@ -25,13 +25,15 @@ that makes the decay law hold. That speed is what makes its end hard:
   field (dim p squared, or a Krylov solve per stage); we stop instead.
 
 So the solve ends as ``SATURATED`` when the error has stopped falling at a
-useful rate: ``rho < saturation``, or ``e_T`` lags the decay law by more than
-``law_tolerance`` (log units), or the adaptive ``Δθ`` must fall below
-``dtheta_min / γ`` (one step would lower ``e_T`` by less than ``dtheta_min``).
-It ends as ``CONVERGED`` at ``target_atol + target_rtol e_T(0)``; as
-``DIVERGED`` on non-finite values or an error above ``divergence * e_T(0)``
-(also when the smallest allowed step blows up); as ``MAX_STEPS`` on the step
-budget and ``THETA_MAX`` at the θ horizon. The well-posed alternative that
+useful rate: ``rho < saturation`` (reason ``RATE``), or ``e_T`` lags the
+decay law by more than ``law_tolerance`` in log units (``LAW``); as
+``STALLED`` when the adaptive ``Δθ`` must fall below ``dtheta_min / γ`` (one
+step would lower ``e_T`` by less than ``dtheta_min``: ``STEP_FLOOR``). It
+ends as ``CONVERGED`` at ``target_atol + target_rtol e_T(0)`` (``TARGET``);
+as ``DIVERGED`` on non-finite values (``NONFINITE``) or an error above
+``divergence * e_T(0)`` (``GROWTH``, also when the smallest allowed step
+blows up); as ``MAX_STEPS`` on the step budget (``BUDGET``) and
+``THETA_MAX`` at the θ horizon (``HORIZON``). The well-posed alternative that
 reaches the optimum is a penalised task map with :class:`trajrep.GaussNewton`
 or :class:`trajrep.OptaxMinimiser`.
 """
@@ -42,15 +44,23 @@ import math
 
 import diffrax
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
+from .._checks import (
+    INTEGRATOR,
+    check_fraction,
+    check_instance,
+    check_int,
+    check_nonnegative,
+    check_number,
+    check_positive,
+)
+from .._integrate import RK4, AbstractIntegrator
+from .._jacobian import Linearisation, linearise, pseudo_inverse
+from .._problem import Problem
+from .._solution import Solution, StopReason, build_solution
 from ._base import AbstractSolver
-from ._integrate import RK4, AbstractIntegrator
-from ._jacobian import Linearisation, linearise, pseudo_inverse
-from ._problem import Problem
-from ._solution import Solution, Status
 
 
 def _stages(solver) -> int:
@@ -113,6 +123,24 @@ class ThetaFlow(AbstractSolver):
     stop_rules: bool = eqx.field(static=True, default=True)
     integrator: AbstractIntegrator = RK4()
 
+    def __check_init__(self):
+        check_positive("gamma", self.gamma)
+        check_positive("rtol", self.rtol)
+        check_positive("atol", self.atol)
+        check_positive("dtheta", self.dtheta, optional="adaptive")
+        check_positive("dtheta_min", self.dtheta_min, optional="no stiffness stop")
+        check_nonnegative("damping", self.damping)
+        check_fraction("saturation", self.saturation)
+        check_positive("law_tolerance", self.law_tolerance)
+        check_fraction("target_rtol", self.target_rtol)
+        check_nonnegative("target_atol", self.target_atol)
+        check_positive("theta_max", self.theta_max, optional="2 ln(1/target_rtol) / gamma")
+        check_number("divergence", self.divergence, low=1.0, expect="a finite number > 1")
+        check_int("max_steps", self.max_steps)
+        check_instance("theta_solver", self.theta_solver, diffrax.AbstractSolver,
+                       "a diffrax solver (e.g. diffrax.Tsit5())")  # fmt: skip
+        check_instance("integrator", self.integrator, AbstractIntegrator, INTEGRATOR)
+
     def _eps2_per_error(self, lin0: Linearisation):
         # eps^2 = damping * kappa_0 * sum(e_T), kappa_0 = mean eig(Gamma_0) / sum(e_T(0)):
         # scale-free, and it stays in proportion on a zero-residual problem
@@ -155,7 +183,7 @@ class ThetaFlow(AbstractSolver):
             bad = ~jnp.isfinite(e) | ~jnp.isfinite(rho) | (e > self.divergence * e0)
             bad = bad | ~jnp.all(jnp.isfinite(lin.alpha))
             saturated = (rho < self.saturation) | lagging(theta, e)
-            return lin, e, saturated, bad
+            return lin, e, rho, saturated, bad
 
         def stop(theta, x, args, **kwargs):
             # Only a rollout per accepted step: a falling rho shows up as a lag.
@@ -203,30 +231,39 @@ class ThetaFlow(AbstractSolver):
         theta_hist, theta_end = sol.ts
         error_hist, x_end = sol.ys
         p = x_end[0].reshape(shape)
-        lin, e, saturated, bad = verdict(theta_end[0], p)
+        lin, e, rate, saturated, bad = verdict(theta_end[0], p)
         # At dt_min: stiff (the smallest step is fine) or blowing up (it is not)?
         probe = p.ravel() + (self.dtheta_min or 0.0) / gamma * direction(lin)
         e_probe = jnp.sum(integ.errors(problem, probe.reshape(shape))[0])
         blows_up = ~jnp.isfinite(e_probe) | (e_probe > self.divergence * e0)
         result = sol.result
-        status = jnp.select(
+        dt_min = result == diffrax.RESULTS.dt_min_reached
+        reason = jnp.select(
             [
+                bad & (e > self.divergence * e0),
                 bad,
                 e <= target,
+                saturated & (rate < self.saturation),
                 saturated,
                 result == diffrax.RESULTS.max_steps_reached,
                 result == diffrax.RESULTS.successful,
-                (result == diffrax.RESULTS.dt_min_reached) & ~blows_up,
+                dt_min & ~blows_up,
+                dt_min & jnp.isfinite(e_probe),
+                dt_min,
             ],
             [
-                Status.DIVERGED,
-                Status.CONVERGED,
-                Status.SATURATED,
-                Status.MAX_STEPS,
-                Status.THETA_MAX,
-                Status.SATURATED,
+                StopReason.GROWTH,
+                StopReason.NONFINITE,
+                StopReason.TARGET,
+                StopReason.RATE,
+                StopReason.LAW,
+                StopReason.BUDGET,
+                StopReason.HORIZON,
+                StopReason.STEP_FLOOR,
+                StopReason.GROWTH,
+                StopReason.NONFINITE,
             ],
-            default=Status.DIVERGED,
+            default=StopReason.INTEGRATOR,
         ).astype(jnp.int32)
         stats = sol.stats
         accepted = stats["num_accepted_steps"]
@@ -235,31 +272,15 @@ class ThetaFlow(AbstractSolver):
         return build_solution(
             problem,
             p,
-            lin,
-            theta=theta_hist,
+            lin.errors,
+            lin.states,
+            progress=theta_hist,
             error_history=error_hist,
             error_initial=lin0.errors,
-            theta_final=theta_end[0],
-            status=status,
+            progress_final=theta_end[0],
+            reason=reason,
             num_steps=accepted,
             num_rejected=rejected,
             num_evaluations=evals,
+            progress_label="theta",
         )
-
-
-def build_solution(problem: Problem, p: Array, lin: Linearisation, **fields) -> Solution:
-    """Assemble a :class:`Solution` from the final control and its linearisation."""
-    grid = problem.grid
-    outputs = jax.vmap(problem.system.output)(lin.states)
-    desired = jax.vmap(problem.task.desired)(grid.ts)
-    return Solution(
-        control=p,
-        controls=problem.control_values(p),
-        ts=grid.ts,
-        states=lin.states,
-        outputs=outputs,
-        desired=desired,
-        error_final=lin.errors,
-        tracking_error_final=lin.errors - problem.task.penalty(p, problem.control, grid),
-        **fields,
-    )
