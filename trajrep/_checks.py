@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import weakref
 
 import jax
 import numpy as np
@@ -134,3 +135,26 @@ def recheck(module) -> None:
         check = cls.__dict__.get("__check_init__")
         if check is not None:
             check(module)
+
+
+_PASSED: set[int] = set()
+
+
+def once_per_object(check, obj) -> None:
+    """``check(obj)``, skipped for an object that already passed it.
+
+    trajrep's modules are immutable (frozen dataclasses holding immutable arrays),
+    so a check that passed stays passed for the object's lifetime; a changed copy
+    (``equinox.tree_at``) is a new object and is checked again. Objects holding
+    tracers are always checked (their checks skip the traced values anyway).
+    """
+    key = (id(check), id(obj))
+    if key in _PASSED:
+        return
+    check(obj)
+    if is_concrete(obj):
+        try:
+            weakref.finalize(obj, _PASSED.discard, key)
+        except TypeError:  # not weak-referenceable: check every time
+            return
+        _PASSED.add(key)

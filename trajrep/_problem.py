@@ -109,9 +109,20 @@ class Problem(eqx.Module):
         check_finite("q0", self.q0)
         check_finite("u0", self.u0)
         dtype = jnp.result_type(self.q0)
-        _check_system_shapes(system, dtype)
-        r = system.output_dim
-        _check_desired(self.task.desired, r, dtype)
+        # The functions' shapes depend only on the problem's structure, its functions and
+        # its arrays' shapes: evaluated once per such key (tracing costs milliseconds), while
+        # the values above are checked on every call.
+        key = _shape_key(self)
+        r = _CHECKED_SHAPES.get(key) if key is not None else None
+        if r is None:
+            _check_system_shapes(system, dtype)
+            r = system.output_dim
+            _check_desired(self.task.desired, r, dtype)
+            _check_weights_shape(self.task.weights, r, dtype)
+            if key is not None:
+                if len(_CHECKED_SHAPES) >= _MAX_CACHED:
+                    _CHECKED_SHAPES.pop(next(iter(_CHECKED_SHAPES)))
+                _CHECKED_SHAPES[key] = r  # the output dimension
         _check_weights(self.task.weights, r, grid, dtype)
 
     @property
@@ -122,6 +133,27 @@ class Problem(eqx.Module):
     def control_values(self, p: Array) -> Array:
         """The control sampled at the grid nodes, ``(N + 1, m)``."""
         return self.control.stage_values(p, self.grid)[0]
+
+
+_CHECKED_SHAPES: dict = {}  # shape key -> output dimension r, for keys that passed
+_MAX_CACHED = 256
+
+
+def _shape_key(problem: Problem):
+    """A hashable key of what the shape checks depend on, or ``None`` (then no caching)."""
+    leaves, treedef = jax.tree_util.tree_flatten(problem)
+    parts = []
+    for leaf in leaves:
+        if hasattr(leaf, "shape") and hasattr(leaf, "dtype"):
+            parts.append((tuple(leaf.shape), str(leaf.dtype)))
+        else:
+            parts.append(leaf)  # functions and Python numbers: by identity / value
+    key = (treedef, tuple(parts))
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
 
 
 def check_initial_control(problem: Problem, u0) -> Array:
@@ -209,8 +241,7 @@ def _check_desired(desired, r: int, dtype) -> None:
         )
 
 
-def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:
-    expect = "finite and > 0"
+def _check_weights_shape(w, r: int, dtype) -> None:
     if callable(w):
         out = _eval_shape("weights W(t)", w, jax.ShapeDtypeStruct((), dtype))
         if getattr(out, "shape", None) not in ((), (r,)):
@@ -218,6 +249,12 @@ def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:
                 f"weights W(t) must return a scalar or shape ({r},); "
                 f"got {getattr(out, 'shape', out)}"
             )
+
+
+def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:
+    """Positive, finite weights (a callable ``W(t)`` spot-checked at a few times)."""
+    expect = "finite and > 0"
+    if callable(w):
         if not (is_concrete(grid.horizon) and is_concrete(w)):
             return
         ts = np.asarray(_WEIGHT_PROBES) * float(grid.horizon)

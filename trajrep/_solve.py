@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._checks import recheck
+from ._checks import once_per_object, recheck
 from ._problem import Problem, check_initial_control
 from ._solution import Solution, Status, StopReason
 from ._solver import AbstractSolver, ThetaFlow
@@ -32,8 +32,8 @@ def check_entry(problem: Problem, solver: AbstractSolver, *, batched_problem: bo
     if batched_problem:
         dynamic, static = eqx.partition(problem, eqx.is_array)
         member = eqx.combine(jax.tree.map(lambda x: x[0] if x.ndim else x, dynamic), static)
-    member.check()
-    recheck(solver)
+    once_per_object(Problem.check, member)
+    once_per_object(recheck, solver)
     solver.check(member)
 
 
