@@ -1,7 +1,10 @@
-"""The ``trajrep`` command line: argument errors, the JSON records, the files written."""
+"""The ``trajrep`` command line: argument errors, the JSON records, the files written,
+the exit statuses, the help text."""
 
 import json
 import math
+import os
+import re
 import subprocess
 import sys
 
@@ -28,6 +31,38 @@ FIGURES = {
 }
 
 
+def expected_exit(records):
+    """The documented exit status (``trajrep --help``): 3 a solve did not succeed, else 4 a
+    result failed its certificate, else 0."""
+    if any(r["status"] not in ("converged", "saturated", "unresolved") for r in records):
+        return 3
+    if any(r["certified"] is not True for r in records):
+        return 4
+    return 0
+
+
+def trajrep_cli(*args, env=None, timeout=180):
+    """Run ``python -m trajrep ARGS`` in a fresh process (exit status, stdout, stderr)."""
+    env = None if env is None else {**os.environ, **env}
+    return subprocess.run(
+        [sys.executable, "-m", "trajrep", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def one_line_error(proc, *words):
+    """``proc`` failed with status 2 and one line on stderr naming ``words``, no traceback."""
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith("trajrep solve: error: "), proc.stderr
+    for word in words:
+        assert word in proc.stderr, (word, proc.stderr)
+    assert proc.stdout == ""
+
+
 def check_record(rec, simulation, gamma):
     assert KEYS <= rec.keys()
     assert rec["simulation"] == simulation
@@ -47,7 +82,10 @@ def check_record(rec, simulation, gamma):
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    assert cli.main(["reproduce", "all", "--out", str(out), "--samples", str(N), "--quiet"]) == 0
+    status = cli.main(["reproduce", "all", "--out", str(out), "--samples", str(N), "--quiet"])
+    # The exit status reports any simulation that did not succeed; the files are written anyway.
+    summary = json.loads((out / "summary.json").read_text())
+    assert status == summary["exit_status"] == expected_exit(summary["simulations"])
     return out
 
 
@@ -74,23 +112,27 @@ def test_reproduce_writes_every_figure_and_summary(reproduced):
 
 def test_solve_prints_table_progress_and_json(reproduced, tmp_path, capsys):
     path = tmp_path / "sub" / "sol.json"
-    assert cli.main(["solve", "--simulation", "2", "--samples", str(N), "--json", str(path)]) == 0
+    status = cli.main(["solve", "--simulation", "2", "--samples", str(N), "--json", str(path)])
     captured = capsys.readouterr()
     rec = json.loads(path.read_text())
+    assert status == expected_exit([rec])
     check_record(rec, 2, 4.0)
     assert rec["method"] == "flow"
     assert rec["status"] in captured.out and "e_T final" in captured.out
+    assert rec["reason"] in captured.out and "certified" in captured.out
     assert "simulation 2" in captured.err  # the progress bar
 
 
 def test_solve_method_and_gamma(tmp_path, capsys):
     path = tmp_path / "euler.json"
-    args = ["solve", "--simulation", "1", "--method", "euler", "--gamma", "2"]
-    assert cli.main([*args, "--samples", str(N), "--json", str(path), "--quiet"]) == 0
+    # The paper's explicit Euler: its rate is γ (the linearly implicit one follows its own law).
+    args = ["solve", "--simulation", "1", "--method", "euler-explicit", "--gamma", "2"]
+    status = cli.main([*args, "--samples", str(N), "--json", str(path), "--quiet"])
     assert capsys.readouterr().err == ""  # --quiet silences the progress bar
     rec = json.loads(path.read_text())
+    assert status == expected_exit([rec])
     check_record(rec, 1, 2.0)
-    assert rec["method"] == "euler" and rec["paper_class"] == 2
+    assert rec["method"] == "euler-explicit" and rec["paper_class"] == 2
 
 
 def test_solve_multiple_shooting_with_a_penalty(tmp_path, capsys):
@@ -99,6 +141,7 @@ def test_solve_multiple_shooting_with_a_penalty(tmp_path, capsys):
     assert cli.main([*args, "--samples", str(N), "--json", str(path), "--quiet"]) == 0
     rec = json.loads(path.read_text())
     assert rec["method"] == "multiple-shooting" and rec["status"] == "converged"
+    assert rec["certified"] is True
     # The objective carries the penalty; the certified tracking error matches the solver's.
     assert rec["objective"] > rec["error_final"] > 0
     assert abs(rec["error_certified"] / rec["error_final"] - 1) < 2e-2
@@ -106,12 +149,11 @@ def test_solve_multiple_shooting_with_a_penalty(tmp_path, capsys):
 
 def test_python_dash_m(tmp_path):
     path = tmp_path / "sim2.json"
-    cmd = [sys.executable, "-m", "trajrep", "solve", "--simulation", "2", "--samples", "50"]
-    proc = subprocess.run(
-        [*cmd, "--quiet", "--json", str(path)], capture_output=True, text=True, timeout=120
+    proc = trajrep_cli(
+        "solve", "--simulation", "2", "--samples", "50", "--quiet", "--json", str(path)
     )
-    assert proc.returncode == 0, proc.stderr
     rec = json.loads(path.read_text())
+    assert proc.returncode == expected_exit([rec]), proc.stderr
     assert rec["simulation"] == 2 and rec["samples"] == 50
     assert rec["status"] in STATUSES and rec["error_final"] < rec["error_initial"]
 
@@ -131,6 +173,12 @@ def test_python_dash_m(tmp_path):
         (["solve", "--simulation", "2", "--gamma", "abc"], "--gamma"),
         (["solve", "--simulation", "2", "--gamma", "nan"], "--gamma"),
         (["solve", "--simulation", "2", "--method", "newton"], "--method"),
+        (["solve", "4"], "K"),
+        (["solve", "2", "--simulation", "3"], "--simulation"),
+        (["solve", "2", "--gamma", "1e300"], "--gamma"),
+        (["solve", "2", "--gamma", "1e-7"], "--gamma"),
+        (["solve", "3", "--method", "lbfgs", "--gamma", "2"], "--gamma"),
+        (["reproduce", "1", "--quiet", "--out", "/dev/null/x"], "--out"),
     ],
 )
 def test_bad_arguments_exit_2(argv, name, capsys):
@@ -152,3 +200,134 @@ def test_decay_rate_fits_the_exponential_stretch():
     # Off the law from the start: at least 3 points are still fitted.
     assert cli.decay_rate(theta, 5.0 * np.exp(-1.0 * theta), 3.0) == pytest.approx(1.0)
     assert cli.decay_rate(theta[:1], e[:1], 3.0) is None
+
+
+# ------------------------------------------------------------ the findings of a user's session
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (
+            ["--method", "gauss-newton"],
+            ["--method", "GaussNewton minimises the scalar task map K1"],
+        ),
+        (["--method", "lm"], ["--method", "LevenbergMarquardt minimises the scalar task map K1"]),
+        (["--method", "multiple-shooting"], ["--method", "MultipleShooting minimises"]),
+        (["--rho", "1"], ["--rho", "control_penalty applies to the scalar task map K1"]),
+    ],
+)
+def test_a_method_or_penalty_that_does_not_apply_is_a_usage_error(args, words):
+    # trajrep's input checks (before tracing) reject K1-only methods and the penalty on K2:
+    # one line on stderr and exit status 2, not a traceback and status 1.
+    proc = trajrep_cli("solve", "--simulation", "2", *args, "--samples", "20", "--quiet")
+    one_line_error(proc, "Simulation 2", *words)
+
+
+def test_k1_only_marks_agree_with_the_solvers_checks(monkeypatch):
+    sims = {k: trajrep.paper.simulation(k, num_steps=20) for k in (1, 2)}
+    for method in cli.METHODS.values():
+        solver = method.solver(sims[1])
+        solver.check(sims[1].problem)  # every method applies to Simulation 1 (K1)
+        if method.k1_only:
+            with pytest.raises(TypeError, match="K1"):
+                solver.check(sims[2].problem)
+        else:
+            solver.check(sims[2].problem)
+    assert cli.K1_ONLY == ("gauss-newton", "lm", "multiple-shooting")
+    monkeypatch.setenv("COLUMNS", "200")  # one line per method in the help
+    text = cli.build_parser().commands["solve"].format_help()
+    rows = {line.split()[0]: line for line in text.splitlines() if line.startswith("  ")}
+    assert {name for name in cli.METHODS if rows[name].endswith("[K1 only]")} == set(cli.K1_ONLY)
+    flat = " ".join(text.split())
+    assert "gauss-newton, lm, multiple-shooting minimise K1" in flat  # the --method help
+
+
+def test_gamma_range_and_a_robust_decay_rate():
+    proc = trajrep_cli("solve", "1", "--gamma", "1e300", "--samples", "20", "--quiet")
+    one_line_error(proc, "--gamma", "[1e-06, 1e+06]", "'1e300'")
+    # decay_rate never raises: the θ-scale of γ = 1e300 (the SVD failure), overflow, non-finite.
+    theta = np.linspace(0.0, 2.0, 41)
+    e = 5.0 * np.exp(-3.0 * theta)
+    assert cli.decay_rate(theta * 1e-300, e, 3e300) == pytest.approx(3e300, rel=1e-9)
+    assert cli.decay_rate(theta * 1e-310, e, 3e310) is None  # the rate overflows
+    assert cli.decay_rate(theta, e, 1e308) == pytest.approx(3.0)  # γθ overflows: 3 points
+    for gamma in (math.inf, math.nan, 0.0, -1.0):
+        assert cli.decay_rate(theta, e, gamma) is None
+    assert cli.decay_rate(np.zeros(5), e[:5], 3.0) is None  # θ all at one value
+    assert cli.decay_rate(theta, np.full(41, np.inf), 3.0) is None
+    assert cli.decay_rate(theta, np.where(theta > 0.5, np.nan, e), 3.0) == pytest.approx(3.0)
+
+
+def test_a_diverged_solve_shows_no_result_and_exits_3(tmp_path):
+    path = tmp_path / "diverged.json"
+    args = ["solve", "1", "--method", "euler-explicit", "--samples", "2", "--quiet", "--json"]
+    args.append(str(path))
+    proc = trajrep_cli(*args)
+    assert proc.returncode == 3, proc.stderr
+    rec = json.loads(path.read_text())
+    assert rec["status"] == "diverged" and rec["reason"] and "diverged" in rec["message"]
+    for key in cli.RESULT_FIELDS:
+        assert rec[key] is None or rec[key] == [None] * len(rec[key]), key
+    assert rec["error_initial"] > 0  # the input is still reported
+    header, _, row, *notes = proc.stdout.splitlines()
+    cells = dict(zip(re.split(r"\s{2,}", header), re.split(r"\s{2,}", row), strict=True))
+    assert cells["status"] == "diverged" and cells["stop"] == rec["reason"]
+    assert cells["e_T final"] == cells["e_T certified"] == cells["certified"] == "-"
+    assert any("diverged" in note and "no result" in note for note in notes)
+
+
+def test_exit_status_scheme():
+    def rec(status, certified=True):
+        return {"status": status, "certified": certified}
+
+    assert cli.exit_status([rec("converged"), rec("saturated")]) == 0
+    for status in ("stalled", "max_steps", "theta_max", "diverged"):
+        assert cli.exit_status([rec("converged"), rec(status)]) == 3
+    assert cli.exit_status([rec("converged", False)]) == 4
+    assert cli.exit_status([rec("converged", None)]) == 4
+    assert cli.exit_status([rec("max_steps", False)]) == 3  # 3 wins over 4
+    assert set(cli.EXIT_CODES) == {0, 1, 2, 3, 4}
+
+
+def test_a_result_that_fails_its_certificate_is_flagged_and_exits_4():
+    # L-BFGS on Simulation 2 at N = 20 converges on the RK4 grid to an error that the
+    # accurate re-integration does not confirm.
+    proc = trajrep_cli("solve", "2", "--method", "lbfgs", "--samples", "20", "--quiet")
+    header, _, row, *notes = proc.stdout.splitlines()
+    cells = dict(zip(re.split(r"\s{2,}", header), re.split(r"\s{2,}", row), strict=True))
+    assert cells["status"] == "converged" and cells["stop"] == "gradient"
+    assert cells["certified"] == "FAIL"
+    assert proc.returncode == 4, proc.stderr
+    assert any("certificate FAILED" in note for note in notes)
+
+
+def test_help_wraps_at_spaces_only_and_solve_takes_a_positional(tmp_path):
+    for columns in ("60", "100"):
+        proc = trajrep_cli("solve", "--help", env={"COLUMNS": columns})
+        assert proc.returncode == 0
+        assert "multiple-shootinglifted" not in proc.stdout
+        assert re.search(r"\n  multiple-shooting {2,}lifted", proc.stdout)
+        assert not re.search(r"[A-Za-z]-\n", proc.stdout), proc.stdout  # no "gauss-" / "newton"
+        assert "exit status:" in proc.stdout and "\n  3  " in proc.stdout
+    proc = trajrep_cli("solve", "2", "--simulation", "3", "--samples", "20", "--quiet")
+    one_line_error(proc, "--simulation", "conflicts")
+
+
+def test_verbose_says_where_the_time_goes(tmp_path):
+    # The positional K and --simulation K (the same) are accepted together.
+    path = tmp_path / "v.json"
+    args = ["solve", "2", "--simulation", "2", "--samples", "20", "--quiet", "--verbose"]
+    proc = trajrep_cli(*args, "--json", str(path))
+    rec = json.loads(path.read_text())
+    assert rec["simulation"] == 2 and proc.returncode == expected_exit([rec])
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 3 and all(line.startswith("trajrep: ") for line in lines), lines
+    assert re.search(r"startup \d+\.\d\d s .*imports of jax and trajrep", lines[0])
+    assert re.search(
+        r"simulation 2 \(flow\): first call \d+\.\d\d s \(trace \+ compile \+ solve\), "
+        r"solve \d+\.\d{3} s \(a second, compiled call\), certification \d+\.\d\d s",
+        lines[1],
+    )
+    assert re.search(r"total \d+\.\d\d s since the process started", lines[2])
+    assert rec["certify_s"] > 0 and rec["first_call_s"] > rec["solve_s"] > 0

@@ -1,4 +1,10 @@
-"""The θ-flow (13) on the paper's three simulations: decay law, statuses, classes, vmap."""
+"""The θ-flow (13) on the paper's three simulations: decay law, statuses, classes, vmap.
+
+The decay-law and class tests use the paper's explicit θ integrators (Tsit5 at tight
+tolerances, explicit Euler): they test the flow's mathematics, which holds for any
+integrator. The default linearly implicit integrator has its own tests
+(``tests/test_stiff_flow.py``).
+"""
 
 import diffrax
 import equinox as eqx
@@ -24,7 +30,7 @@ def exponential_stretch(sol, gamma):
 @pytest.fixture(scope="module", params=[1, 2, 3])
 def paper_run(request):
     sim = trajrep.paper.simulation(request.param, N)
-    return sim, trajrep.solve(sim.problem, sim.solver())
+    return sim, trajrep.solve(sim.problem, sim.solver(theta_solver=diffrax.Tsit5()))
 
 
 def test_decay_law(paper_run):
@@ -47,9 +53,9 @@ def test_history_is_consistent(paper_run):
     assert int(sol.num_evaluations) > int(sol.num_steps)
 
 
-def test_sim1_saturates_at_positive_error():
+def test_sim1_explicit_stops_at_positive_error():
     sim = trajrep.paper.simulation(1, N)
-    sol = trajrep.solve(sim.problem, sim.solver())
+    sol = trajrep.solve(sim.problem, sim.solver(theta_solver=diffrax.Tsit5()))
     # The explicit θ integrator stops at its step floor on the way to the plateau.
     assert sol.status == trajrep.Status.STALLED, sol.message
     assert sol.reason == trajrep.StopReason.STEP_FLOOR

@@ -264,8 +264,8 @@ SOLVER_CASES = [
     ),
     ("gamma inf", dict(gamma=jnp.inf), ValueError, "gamma must be a finite number > 0; got inf"),
     ("gamma str", dict(gamma="3"), TypeError, "gamma must be a finite number > 0; got '3'"),
-    ("rtol=0", dict(rtol=0.0), ValueError, "rtol must be a finite number > 0; got 0.0"),
-    ("atol<0", dict(atol=-1e-9), ValueError, "atol must be a finite number > 0; got -1e-09"),
+    ("rtol=0", dict(rtol=0.0), ValueError, "rtol must be a finite number > 0 (or None"),
+    ("atol<0", dict(atol=-1e-9), ValueError, "atol must be a finite number > 0 (or None"),
     ("dtheta=0", dict(dtheta=0.0), ValueError, "dtheta must be a finite number > 0"),
     ("max_steps=0", dict(max_steps=0), ValueError, "max_steps must be an int >= 1; got 0"),
     ("max_steps float", dict(max_steps=2.5), ValueError, "max_steps must be an int >= 1; got 2.5"),
@@ -312,7 +312,7 @@ def test_check_solver_not_a_solver(problem):
 SOLVE_SOLVER_CASES = [
     ("gamma<0", dict(gamma=-1.0), ValueError, "gamma must be a finite number > 0; got -1.0"),
     ("saturation=0", dict(saturation=0.0), ValueError, "saturation must be a number in (0, 1)"),
-    ("rtol=0", dict(rtol=0.0), ValueError, "rtol must be a finite number > 0; got 0.0"),
+    ("rtol=0", dict(rtol=0.0), ValueError, "rtol must be a finite number > 0 (or None"),
 ]
 
 
@@ -323,7 +323,10 @@ SOLVE_SOLVER_CASES = [
 )
 def test_solve_checks_solver(problem, options, exc, message):
     ((name, value),) = options.items()
-    solver = eqx.tree_at(lambda s: getattr(s, name), trajrep.ThetaFlow(max_steps=4), value)
+    solver = eqx.tree_at(
+        lambda s: getattr(s, name), trajrep.ThetaFlow(max_steps=4), value,
+        is_leaf=lambda x: x is None,
+    )  # fmt: skip
     with pytest.raises(exc) as info:
         trajrep.solve(problem, solver)
     assert message in str(info.value), str(info.value)
@@ -402,7 +405,9 @@ def test_midflow_blowup_adaptive_is_not_converged(escape_problem):
     # Tsit5's trial steps see inf and are rejected until Δθ < dtheta_min/γ: the solve ends
     # at θ = 0 by the step floor (STALLED), or as DIVERGED when the smallest step blows up.
     # It must never be CONVERGED nor MAX_STEPS/THETA_MAX.
-    sol = trajrep.solve(escape_problem, trajrep.ThetaFlow(max_steps=16))
+    sol = trajrep.solve(
+        escape_problem, trajrep.ThetaFlow(theta_solver=diffrax.Tsit5(), max_steps=16)
+    )
     assert int(sol.status) in (trajrep.Status.DIVERGED, trajrep.Status.STALLED), sol.message
     assert_honest(sol)
 
@@ -419,7 +424,7 @@ def test_simulation_1_stops_below_a_tenth():
     # Non-admissible line (paper, Sim. 1): the error falls towards e* > 0 until the explicit
     # θ integrator's step floor stops it (STALLED, reason STEP_FLOOR).
     sim = trajrep.paper.simulation(1, num_steps=100)
-    sol = trajrep.solve(sim.problem, sim.solver())
+    sol = trajrep.solve(sim.problem, sim.solver(theta_solver=diffrax.Tsit5()))
     assert sol.status == trajrep.Status.STALLED, sol.message
     assert sol.reason == trajrep.StopReason.STEP_FLOOR
     e0, e1 = float(sol.error_initial[0]), float(sol.error_final[0])

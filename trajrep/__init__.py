@@ -48,6 +48,7 @@ from ._solver import LevenbergMarquardt as LevenbergMarquardt
 from ._solver import MultipleShooting as MultipleShooting
 from ._solver import OptaxMinimiser as OptaxMinimiser
 from ._solver import Report as Report
+from ._solver import RosenbrockW as RosenbrockW
 from ._solver import ThetaFlow as ThetaFlow
 from ._system import ControlAffineSystem as ControlAffineSystem
 from ._system import FunctionSystem as FunctionSystem

@@ -227,6 +227,14 @@ class RK4(AbstractIntegrator):
     def errors_and_jacobian(self, problem, p):
         if self.adjoint != "structured":
             return super().errors_and_jacobian(problem, p)
+        e, J, states, _ = self.errors_jacobian_and_steps(problem, p)
+        return e, J, states
+
+    def errors_jacobian_and_steps(
+        self, problem: Problem, p: Array
+    ) -> tuple[Array, Array, Array, tuple[Array, Array]]:
+        """:meth:`errors_and_jacobian` by the structured adjoint, plus the step Jacobians
+        ``(Fq, Fa)`` it computed on the way (for solvers that also need the LQ model)."""
         system, task, grid = problem.system, problem.task, problem.grid
         a, pullback = problem.control.stage_controls_vjp(p, grid)
         states, stages = self.rollout_stages(problem, p)
@@ -241,7 +249,7 @@ class RK4(AbstractIntegrator):
         ga = stage_gradients(Fq, Fa, jnp.swapaxes(Lq, 0, 1))  # (N, s, 3, m)
         J = jax.vmap(pullback, in_axes=1)(ga)
         pen, g_pen = jax.value_and_grad(task.penalty)(p, problem.control, grid)
-        return e + pen, J + g_pen[None], states
+        return e + pen, J + g_pen[None], states, (Fq, Fa)
 
 
 def stage_gradients(Fq: Array, Fa: Array, Lq: Array) -> Array:

@@ -25,6 +25,7 @@ call each per step).
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
@@ -161,3 +162,79 @@ def linear_response(F: Array, P: Array, Q: Array, du: Array) -> Array:
 
 def _bmv(A: Array, v: Array) -> Array:
     return jnp.einsum("kij,kj->ki", A, v)
+
+
+class LQFactor(eqx.Module):
+    """The quadratic part of the Riccati recursion, reusable for any gradient term ``g``.
+
+    For ``min sum_k 1/2 |D_k dq_k|^2 + 1/2 du_k^T H_k du_k + du_k^T O_k du_{k+1} + g_k . du_k``
+    over the linearised step with ``dq_0 = 0``, in the augmented state
+    ``x_k = (dq_k, du_k)`` and input ``v_k = du_{k+1}``: ``x_{k+1} = A_k x_k + B_k v_k``,
+    optimal input ``v_k = K_k x_k + kff_k``. The matrix sweep (:func:`lq_factor`) does
+    not depend on ``g``; each ``g`` then costs one vector sweep each way
+    (:func:`lq_solve`). That is what a linearly implicit θ-step needs: several
+    right-hand sides against one matrix.
+
+    Attributes:
+        Acl: ``(N, z, z)``: the closed-loop transitions ``A_k + B_k K_k``.
+        L: ``(N, m, z)``: ``kff_k = -L_k s_{k+1}`` (``s`` the affine cost-to-go term).
+        B: ``(N, z, m)``.
+        S0uu_inv: ``(m, m)``: the inverse of the cost-to-go's ``du_0`` block.
+    """
+
+    Acl: Array
+    L: Array
+    B: Array
+    S0uu_inv: Array
+
+
+def lq_factor(F: Array, P: Array, Q: Array, D: Array, H: Array, O: Array) -> LQFactor:
+    """The backward matrix sweep of the LQ model above (shapes as in :func:`solve_lq`).
+
+    The model must be strictly convex in ``du`` (a positive ``H``, e.g. an LM damping).
+    """
+    N, n, m = P.shape
+    dtype = F.dtype
+    z = n + m
+    DtD = jnp.einsum("kri,krj->kij", D, D)
+    G = jnp.zeros((N + 1, z, z), dtype).at[:, :n, :n].set(DtD).at[:, n:, n:].set(H)
+    Ob = jnp.zeros((N, z, m), dtype).at[:, n:, :].set(O)  # x^T Ob v
+    A = jnp.zeros((N, z, z), dtype).at[:, :n, :n].set(F).at[:, :n, n:].set(P)
+    B = jnp.zeros((N, z, m), dtype).at[:, :n, :].set(Q).at[:, n:, :].set(jnp.eye(m, dtype=dtype))
+
+    def back(S, x):
+        Gk, Obk, Ak, Bk = x
+        SA, SB = _mm(S, Ak), _mm(S, Bk)
+        Hxx = Gk + _mm(Ak.T, SA)
+        Hxv = Obk + _mm(Ak.T, SB)
+        Hvv = _mm(Bk.T, SB)
+        sol = spd_solve(Hvv, jnp.concatenate([Hxv.T, Bk.T], axis=1))  # (m, 2z)
+        K, L = -sol[:, :z], sol[:, z:]
+        Sk = Hxx + _mm(Hxv, K)
+        return 0.5 * (Sk + Sk.T), (Ak + _mm(Bk, K), L)
+
+    S0, (Acl, L) = jax.lax.scan(back, G[-1], (G[:-1], Ob, A, B), reverse=True)
+    return LQFactor(Acl, L, B, spd_solve(S0[n:, n:], jnp.eye(m, dtype=dtype)))
+
+
+def lq_solve(factor: LQFactor, g: Array) -> Array:
+    """``du`` ``(N + 1, m)`` minimising the factored model plus ``sum_k g_k . du_k``."""
+    N, z, m = factor.B.shape
+    n = z - m
+    gbar = jnp.concatenate([jnp.zeros((N + 1, n), g.dtype), g], axis=1)
+
+    def back(s, x):
+        gk, Aclk, Lk = x
+        return gk + _mv(Aclk.T, s), -_mv(Lk, s)
+
+    s0, kff = jax.lax.scan(back, gbar[-1], (gbar[:-1], factor.Acl, factor.L), reverse=True)
+    du0 = -_mv(factor.S0uu_inv, s0[n:])
+    x0 = jnp.concatenate([jnp.zeros((n,), g.dtype), du0])
+
+    def forward(x, y):
+        Aclk, Bk, kk = y
+        xn = _mv(Aclk, x) + _mv(Bk, kk)
+        return xn, xn[n:]
+
+    _, dus = jax.lax.scan(forward, x0, (factor.Acl, factor.B, kff))
+    return jnp.concatenate([du0[None], dus], axis=0)

@@ -33,6 +33,9 @@ class Status(enum.IntEnum):
     STALLED = 5
     """The method could not make progress: the adaptive Δθ fell below its floor, or the
     damping of an iterative method exceeded its limit (no step lowers the objective)."""
+    UNRESOLVED = 6
+    """The grid no longer resolves the control: the discrete error and a finer
+    re-integration of the same control part by more than ``grid_tolerance``."""
 
     @property
     def message(self) -> str:
@@ -40,8 +43,9 @@ class Status(enum.IntEnum):
 
     @property
     def successful(self) -> bool:
-        """Converged, or saturated at the plateau (the end of a tracking problem)."""
-        return self in (Status.CONVERGED, Status.SATURATED)
+        """Converged, saturated at the plateau (the end of a tracking problem), or
+        stopped where the grid stops resolving the control (the end a grid allows)."""
+        return self in (Status.CONVERGED, Status.SATURATED, Status.UNRESOLVED)
 
 
 _STATUS_MESSAGES = {
@@ -51,6 +55,7 @@ _STATUS_MESSAGES = {
     Status.DIVERGED: "diverged",
     Status.THETA_MAX: "reached theta_max",
     Status.STALLED: "stalled (no further progress possible)",
+    Status.UNRESOLVED: "the grid no longer resolves the control",
 }
 
 
@@ -70,6 +75,8 @@ class StopReason(enum.IntEnum):
     NONFINITE = 10
     GROWTH = 11
     INTEGRATOR = 12
+    STEP_RATE = 13
+    GRID = 14
 
     @property
     def status(self) -> Status:
@@ -115,6 +122,15 @@ _REASONS = {
         "the error grew past divergence times its initial value",
     ),
     StopReason.INTEGRATOR: (Status.DIVERGED, "the theta integrator failed"),
+    StopReason.STEP_RATE: (
+        Status.SATURATED,
+        "the last theta-step lowered e_T at less than saturation times the decay law's rate",
+    ),
+    StopReason.GRID: (
+        Status.UNRESOLVED,
+        "the discrete error and a finer re-integration of the control parted by more than "
+        "grid_tolerance (lower errors would exploit the grid)",
+    ),
 }
 
 RUNNING = -1

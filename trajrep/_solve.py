@@ -52,8 +52,8 @@ def solve(
         u0: initial control parameters, overriding ``problem.u0`` (shape of
             ``problem.u0``). Batch over it with ``jax.vmap``.
         throw: raise an error (inside jit, through ``equinox``'s runtime errors)
-            when the solve does not succeed, i.e. ends neither ``CONVERGED`` nor
-            ``SATURATED``; the message names the stop rule that fired.
+            when the solve does not succeed (ends other than ``CONVERGED``,
+            ``SATURATED`` or ``UNRESOLVED``); the message names the stop rule that fired.
 
     Returns:
         A :class:`Solution` pytree; ``sol.status``, ``sol.reason`` and
@@ -79,6 +79,7 @@ _ERRORS = tuple(
 def raise_unless_successful(sol: Solution) -> Solution:
     """``sol`` with a runtime error attached that fires unless it converged or saturated."""
     failed = (sol.status != Status.CONVERGED) & (sol.status != Status.SATURATED)
+    failed = failed & (sol.status != Status.UNRESOLVED)
     index = jnp.clip(sol.reason, 0, len(_ERRORS) - 1)
     status = eqx.branched_error_if(sol.status, failed, index, _ERRORS)
     return eqx.tree_at(lambda s: s.status, sol, status)

@@ -2,14 +2,23 @@
 
 Usage::
 
-    trajrep reproduce [1|2|3|all] [--out DIR] [--samples N] [--quiet]
-    trajrep solve --simulation K [--method NAME] [--samples N] [--gamma G] [--json FILE] [--quiet]
+    trajrep reproduce [1|2|3|all] [--out DIR] [--samples N] [--quiet] [--verbose]
+    trajrep solve K [--method NAME] [--samples N] [--gamma G] [--rho R]
+                  [--multistart K --seed S] [--json FILE] [--quiet] [--verbose]
 
 ``reproduce`` writes the figures of the paper's Figs. 3-15 as PNG
 (``sim1_controls.png``, ``sim1_path.png``, ...) and ``summary.json`` into
 ``--out``; ``solve`` prints a short table and optionally writes the same
-per-simulation record as JSON. Float64 is enabled here, in :func:`main`, never
-when the library is imported.
+per-simulation record as JSON (``trajrep solve --simulation K`` is the same as
+``trajrep solve K``). Float64 is enabled here, in :func:`main`, never when the
+library is imported.
+
+Exit status (:data:`EXIT_CODES`): 0 every solve converged, saturated or stopped at the
+grid's resolution (unresolved) and passed its certificate; 1 an internal error (a
+traceback); 2 a usage error, one line on stderr (a bad argument, or trajrep's input
+checks rejected the problem); 3 a solve did not succeed (stalled, max_steps,
+theta_max, diverged); 4 a solve succeeded but its result failed the certificate
+(:func:`trajrep.certify`). 3 wins over 4.
 """
 
 from __future__ import annotations
@@ -18,7 +27,10 @@ import argparse
 import dataclasses
 import json
 import math
+import os
+import re
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -31,15 +43,62 @@ import numpy as np
 import optax
 
 import trajrep
+from trajrep._solve import check_entry
+
+
+def _process_age() -> float | None:
+    """Wall seconds since this process started (Linux ``/proc``; ``None`` elsewhere)."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22: starttime, in ticks
+        return max(time.clock_gettime(time.CLOCK_BOOTTIME) - started, 0.0)
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+STARTUP_S = _process_age()
+"""Wall seconds from the process start to this module loaded: Python and the imports of
+jax, diffrax, equinox, optax and trajrep (``--verbose`` reports it)."""
 
 DEFAULT_SAMPLES = 1000
 """Grid intervals N: ``trajrep reproduce all`` stays well within 2 minutes on 2 CPU cores."""
 
 EULER_DECAY_PER_STEP = 0.05
-"""Fixed-Δθ Euler uses Δθ = 0.05/γ: each step asks for a 5% fall of e_T, ~460 steps per
-decade-10 of decay, close to the paper's ~500 steps."""
+"""The paper's explicit fixed-Δθ Euler uses Δθ = 0.05/γ: each step asks for a 5% fall of
+e_T, ~460 steps per decade-10 of decay, close to the paper's ~500 steps."""
+
+IMPLICIT_EULER_STEP = 1.0
+"""The linearly implicit Euler classes use Δθ = 1/γ: each step is a Levenberg-Marquardt
+step on the flow, which then follows its own discrete law ``e_T(0) (1 + γΔθ)^-k``."""
 
 LEGENDRE_DEGREE = 12
+
+GAMMA_RANGE = (1e-6, 1e6)
+"""Accepted ``--gamma``. The θ-flow depends on γθ alone (every θ-scale, Δθ, θ_max, the
+floor, is a multiple of 1/γ), so results do not change with γ in this range; far outside
+it θ runs into float64's under- and overflow (γ = 1e300 puts θ near 1e-300)."""
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_USAGE = 2
+EXIT_UNSUCCESSFUL = 3
+EXIT_UNCERTIFIED = 4
+EXIT_CODES = {
+    EXIT_OK: "success: every solve converged, saturated or ended unresolved (at the grid's "
+    "resolution), and its result passed the certificate",
+    EXIT_INTERNAL: "an internal error (a bug: the traceback is printed; please report it)",
+    EXIT_USAGE: "usage error, one line on stderr: a bad argument, or trajrep's input checks "
+    "rejected the problem (e.g. a K1-only method on Simulation 2)",
+    EXIT_UNSUCCESSFUL: "a solve did not succeed: it ended stalled, max_steps, theta_max or "
+    "diverged (the table's status and stop columns say how; reproduce still writes its files)",
+    EXIT_UNCERTIFIED: "every solve succeeded, but a result failed its certificate: its error "
+    "does not survive an accurate re-integration (the table's certified column says FAIL)",
+}
+"""The exit statuses of ``trajrep``; 3 wins over 4 when both apply."""
+
+SUCCESSFUL = ("converged", "saturated", "unresolved")
+"""The statuses that count as a success (``trajrep.Status.successful``)."""
 
 
 # --------------------------------------------------------------------------- methods
@@ -56,6 +115,9 @@ class Method:
         control: builds the control representation (``None``: sampled, non-parametric).
         solver_options: ``gamma -> ThetaFlow`` keyword options (besides ``gamma``).
         make_solver: for methods other than the θ-flow, ``simulation -> solver``.
+        k1_only: the method minimises the scalar task map K1 (a sum of squares), so it
+            does not apply to Simulation 2 (the vector map K2); the solver's own
+            ``check`` says so too (``tests/test_cli.py`` keeps the two in step).
     """
 
     name: str
@@ -64,6 +126,12 @@ class Method:
     control: Callable[[], trajrep.AbstractControl | None]
     solver_options: Callable[[float], dict[str, Any]] | None = None
     make_solver: Callable[[trajrep.paper.Simulation], trajrep.AbstractSolver] | None = None
+    k1_only: bool = False
+
+    @property
+    def is_theta_flow(self) -> bool:
+        """A θ-flow (``--gamma`` applies; the history is over θ)."""
+        return self.make_solver is None
 
     def simulation(self, k: int, samples: int) -> trajrep.paper.Simulation:
         return trajrep.paper.simulation(k, num_steps=samples, control=self.control())
@@ -75,10 +143,19 @@ class Method:
 
 
 def _adaptive(gamma: float) -> dict[str, Any]:
-    return {}  # ThetaFlow's defaults: Tsit5 with a PID controller, like MATLAB's ode45.
+    return {"theta_solver": trajrep.RosenbrockW()}  # linearly implicit ROS34PW2, adaptive Δθ
 
 
 def _euler(gamma: float) -> dict[str, Any]:
+    # The linearly implicit Euler step with a fixed Δθ (each step an LM step on the flow).
+    return {"theta_solver": trajrep.RosenbrockW("euler"), "dtheta": IMPLICIT_EULER_STEP / gamma}
+
+
+def _explicit(gamma: float) -> dict[str, Any]:
+    return {"theta_solver": diffrax.Tsit5()}  # the paper's ode45: adaptive explicit RK
+
+
+def _explicit_euler(gamma: float) -> dict[str, Any]:
     return {"theta_solver": diffrax.Euler(), "dtheta": EULER_DECAY_PER_STEP / gamma}
 
 
@@ -88,45 +165,72 @@ def _legendre() -> trajrep.AbstractControl:
 
 METHODS: dict[str, Method] = {
     "flow": Method(
-        "flow", 4, "adaptive Tsit5 θ-flow, sampled control (paper class 4)", lambda: None, _adaptive
+        "flow",
+        4,
+        "adaptive linearly implicit θ-flow (ROS34PW2), sampled control (paper class 4)",
+        lambda: None,
+        _adaptive,
     ),
     "euler": Method(
-        "euler", 2, "fixed-Δθ explicit Euler, sampled control (class 2)", lambda: None, _euler
+        "euler",
+        2,
+        "fixed-Δθ linearly implicit Euler, sampled control (class 2)",
+        lambda: None,
+        _euler,
     ),
     "flow-legendre": Method(
         "flow-legendre",
         3,
-        f"adaptive Tsit5, Legendre control of degree {LEGENDRE_DEGREE} (class 3)",
+        f"adaptive linearly implicit θ-flow, Legendre control of degree "
+        f"{LEGENDRE_DEGREE} (class 3)",
         _legendre,
         _adaptive,
     ),
     "euler-legendre": Method(
         "euler-legendre",
         1,
-        f"fixed-Δθ Euler, Legendre control of degree {LEGENDRE_DEGREE} (class 1)",
+        f"fixed-Δθ linearly implicit Euler, Legendre control of degree {LEGENDRE_DEGREE} (class 1)",
         _legendre,
         _euler,
+    ),
+    "flow-explicit": Method(
+        "flow-explicit",
+        4,
+        "the paper's explicit adaptive Tsit5 (ode45) θ-flow, sampled "
+        "control (class 4; stops where the flow turns stiff)",
+        lambda: None,
+        _explicit,
+    ),
+    "euler-explicit": Method(
+        "euler-explicit",
+        2,
+        "the paper's fixed-Δθ explicit Euler, sampled control (class 2)",
+        lambda: None,
+        _explicit_euler,
     ),
     "gauss-newton": Method(
         "gauss-newton",
         None,
-        "Gauss-Newton on the instantaneous map, exact O(N) Riccati steps (K1 only)",
+        "Gauss-Newton on the instantaneous map, exact O(N) Riccati steps",
         lambda: None,
         make_solver=lambda sim: trajrep.GaussNewton(),
+        k1_only=True,
     ),
     "lm": Method(
         "lm",
         None,
-        "Levenberg-Marquardt on the instantaneous map (K1 only)",
+        "Levenberg-Marquardt on the instantaneous map",
         lambda: None,
         make_solver=lambda sim: trajrep.LevenbergMarquardt(),
+        k1_only=True,
     ),
     "multiple-shooting": Method(
         "multiple-shooting",
         None,
-        "lifted (multiple-shooting) Newton/SQP, O(N) Riccati steps, filter (K1 only)",
+        "lifted (multiple-shooting) Newton/SQP, O(N) Riccati steps, filter",
         lambda: None,
         make_solver=lambda sim: trajrep.MultipleShooting(),
+        k1_only=True,
     ),
     "lbfgs": Method(
         "lbfgs",
@@ -145,6 +249,9 @@ METHODS: dict[str, Method] = {
 }
 """The ``--method`` registry."""
 
+K1_ONLY = tuple(m.name for m in METHODS.values() if m.k1_only)
+"""The methods that minimise K1 only (Simulations 1 and 3)."""
+
 
 # --------------------------------------------------------------------------- records
 
@@ -160,22 +267,56 @@ def decay_rate(theta: np.ndarray, errors: np.ndarray, gamma: float) -> float | N
         theta: θ of the saved points, ``(H,)``.
         errors: ``e_T`` there, ``(H,)`` (for K2 the sum of the components).
         gamma: the commanded rate γ.
+
+    Returns:
+        The rate, or ``None`` where there is none to fit: fewer than 2 finite points,
+        a non-finite or non-positive γ, θ all at one value, or values that overflow.
     """
+    theta = np.asarray(theta, dtype=np.float64)
+    errors = np.asarray(errors, dtype=np.float64)
+    if not (math.isfinite(gamma) and gamma > 0):
+        return None
     ok = np.isfinite(theta) & np.isfinite(errors) & (errors > 0)
     theta, errors = theta[ok], errors[ok]
     if theta.size < 2:
         return None
-    lag = np.log(errors / errors[0]) + gamma * theta
-    outside = np.flatnonzero(np.abs(lag) >= 0.05)
-    n = int(outside[0]) if outside.size else theta.size
-    n = min(max(n, 3), theta.size)
-    slope = np.polyfit(theta[:n], np.log(errors[:n]), 1)[0]
-    return float(-slope)
+    with np.errstate(all="ignore"):  # overflow and underflow become inf/0/NaN: tested below
+        log_e = np.log(errors / errors[0])
+        lag = log_e + gamma * theta
+        outside = np.flatnonzero(~(np.abs(lag) < 0.05))  # NaN counts as outside
+        n = int(outside[0]) if outside.size else theta.size
+        n = min(max(n, 3), theta.size)
+        # The slope in θ scaled to [0, 1] (θ may be tiny or huge), closed-form least squares.
+        t, y = theta[:n], log_e[:n]
+        scale = float(np.max(np.abs(t)))
+        if not (math.isfinite(scale) and scale > 0):
+            return None
+        x = t / scale
+        x = x - x.mean()
+        denominator = float(x @ x)
+        if not (math.isfinite(denominator) and denominator > 0):
+            return None
+        rate = -float(x @ (y - y.mean())) / denominator / scale
+    return rate if math.isfinite(rate) else None
 
 
 def _number(x) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None  # JSON has no NaN/inf
+
+
+RESULT_FIELDS = (
+    "objective",
+    "error_final",
+    "error_final_components",
+    "error_certified",
+    "certified",
+    "certificate_gap",
+    "max_control",
+    "max_tracking_error",
+    "decay_rate",
+)
+"""The fields that describe the result; ``null`` for a diverged solve (no result)."""
 
 
 def record(
@@ -186,13 +327,18 @@ def record(
     first_call_s: float,
     solve_s: float,
     cert: trajrep.Certificate | None = None,
+    certify_s: float | None = None,
 ) -> dict[str, Any]:
-    """The JSON record of one solve (the fields ``summary.json`` and ``solve --json`` share)."""
+    """The JSON record of one solve (the fields ``summary.json`` and ``solve --json`` share).
+
+    A diverged solve has no result: its :data:`RESULT_FIELDS` are ``None`` (``null``);
+    ``status``, ``reason`` and ``message`` say what happened.
+    """
     theta, err = sol.history()
     total = err.sum(axis=1)
     tracking = np.linalg.norm(np.asarray(sol.outputs) - np.asarray(sol.desired), axis=1)
     steps = int(sol.num_steps)
-    return {
+    rec = {
         "simulation": sim.number,
         "title": sim.title,
         "method": method.name,
@@ -207,6 +353,7 @@ def record(
         "error_final_components": [_number(e) for e in np.asarray(sol.tracking_error_final)],
         "error_certified": None if cert is None else _number(np.sum(cert.error_certified)),
         "certified": None if cert is None else bool(cert.ok),
+        "certificate_gap": None if cert is None else _number(cert.relative_gap),
         "max_control": _number(np.max(np.abs(np.asarray(sol.controls)))),
         "rho": float(np.asarray(sim.problem.task.control_penalty)),
         "theta_final": _number(sol.progress_final) if sol.progress_label == "theta" else None,
@@ -218,13 +365,72 @@ def record(
         "compile_s": max(first_call_s - solve_s, 0.0),
         "solve_s": solve_s,
         "solve_s_per_step": solve_s / steps if steps else None,
+        "certify_s": certify_s,
         "max_tracking_error": _number(tracking.max()),
         "decay_rate": (
-            decay_rate(theta, total, float(sim.gamma)) if method.make_solver is None else None
+            decay_rate(theta, total, float(sim.gamma)) if method.is_theta_flow else None
         ),
         "gamma": float(sim.gamma),
         "samples": int(sim.problem.grid.num_steps),
     }
+    if rec["status"] == "diverged":
+        for key in RESULT_FIELDS:
+            rec[key] = [None] * len(rec[key]) if isinstance(rec[key], list) else None
+    return rec
+
+
+def exit_status(records: Sequence[dict[str, Any]]) -> int:
+    """The exit status of a command that produced ``records`` (see :data:`EXIT_CODES`)."""
+    if any(rec["status"] not in SUCCESSFUL for rec in records):
+        return EXIT_UNSUCCESSFUL
+    if any(rec["certified"] is not True for rec in records):
+        return EXIT_UNCERTIFIED
+    return EXIT_OK
+
+
+class UsageError(Exception):
+    """A user error found after argument parsing (trajrep's input checks): exit status 2."""
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _check(k: int, method: Method, sim: trajrep.paper.Simulation, rho: float):
+    """The method's solver for ``sim``, after trajrep's input checks (before anything is
+    traced); a ``TypeError``/``ValueError`` of theirs becomes a :class:`UsageError` naming
+    the argument at fault."""
+    k1 = sim.problem.task.is_sum_of_squares
+    try:
+        solver = method.solver(sim)
+        check_entry(sim.problem, solver)
+    except (TypeError, ValueError) as exc:
+        where, hint = f"Simulation {k} with --method {method.name}: ", ""
+        if rho and not k1:
+            where = f"argument --rho: the penalty does not apply to Simulation {k}: "
+        elif method.k1_only and not k1:
+            where = f"argument --method: {method.name} does not apply to Simulation {k}: "
+            hint = f"; K1-only methods: {', '.join(K1_ONLY)}"
+        raise UsageError(where + _one_line(exc) + hint) from None
+    return solver
+
+
+def prepare(
+    k: int, method: Method, samples: int, gamma: float | None = None, *, rho: float = 0.0
+) -> tuple[trajrep.paper.Simulation, trajrep.AbstractSolver]:
+    """Simulation ``k`` and the method's solver, checked by trajrep's input checks.
+
+    Raises:
+        UsageError: the checks rejected the problem or the method (nothing is traced),
+            e.g. a K1-only method on Simulation 2.
+    """
+    sim = method.simulation(k, samples)
+    if gamma is not None:
+        sim = dataclasses.replace(sim, gamma=gamma)
+    if rho:
+        problem = eqx.tree_at(lambda p: p.task.control_penalty, sim.problem, float(rho))
+        sim = dataclasses.replace(sim, problem=problem)
+    return sim, _check(k, method, sim, rho)
 
 
 def run(
@@ -243,18 +449,16 @@ def run(
     With ``rho > 0`` the task map gets the control penalty ``(rho/2)||u||^2``;
     with ``multistart > 1`` that many initial controls are solved as one batch
     and the best is kept. The final control is certified by an accurate
-    re-integration (:func:`trajrep.certify`).
+    re-integration (:func:`trajrep.certify`), timed too (``certify_s``).
 
     Returns:
         ``(simulation, solution, record)``.
+
+    Raises:
+        UsageError: trajrep's input checks rejected the problem or the method
+            (before anything is traced), e.g. a K1-only method on Simulation 2.
     """
-    sim = method.simulation(k, samples)
-    if gamma is not None:
-        sim = dataclasses.replace(sim, gamma=gamma)
-    if rho:
-        problem = eqx.tree_at(lambda p: p.task.control_penalty, sim.problem, float(rho))
-        sim = dataclasses.replace(sim, problem=problem)
-    solver = method.solver(sim)
+    sim, solver = prepare(k, method, samples, gamma, rho=rho)
 
     def once():
         if multistart > 1:
@@ -271,35 +475,69 @@ def run(
     sol = once()
     second = time.perf_counter() - t0
     progress("certifying")
-    cert = trajrep.certify(sim.problem, sol.control)
-    rec = record(sim, sol, method, first_call_s=first, solve_s=second, cert=cert)
+    t0 = time.perf_counter()
+    cert = jax.block_until_ready(trajrep.certify(sim.problem, sol.control))
+    certify_s = time.perf_counter() - t0
+    rec = record(
+        sim, sol, method, first_call_s=first, solve_s=second, cert=cert, certify_s=certify_s
+    )
     rec["multistart"] = multistart
     return sim, sol, rec
 
 
+def _certified(ok: bool | None) -> str:
+    return "-" if ok is None else ("ok" if ok else "FAIL")
+
+
 def format_table(records: Sequence[dict[str, Any]]) -> str:
-    """A plain-text table, one row per record."""
+    """A plain-text table, one row per record, then a note for each record that is not a
+    certified success (its status and stop rule in words, or the certificate's gap).
+
+    ``-`` marks a value that does not exist (a diverged solve has no result).
+    """
     columns = [
         ("sim", "simulation", "{}"),
         ("method", "method", "{}"),
         ("status", "status", "{}"),
+        ("stop", "reason", "{}"),
         ("steps", "steps", "{}"),
         ("evals", "evaluations", "{}"),
         ("e_T(0)", "error_initial", "{:.3e}"),
         ("e_T final", "error_final", "{:.3e}"),
         ("e_T certified", "error_certified", "{:.3e}"),
+        ("certified", "certified", _certified),
         ("θ final", "theta_final", "{:.3f}"),
         ("rate", "decay_rate", "{:.3f}"),
         ("max|y-y_d|", "max_tracking_error", "{:.3e}"),
         ("compile s", "compile_s", "{:.2f}"),
         ("solve s", "solve_s", "{:.3f}"),
     ]
+
+    def cell(value, fmt):
+        if callable(fmt):
+            return fmt(value)
+        return "-" if value is None else fmt.format(value)
+
     rows = [[head for head, _, _ in columns]]
     for rec in records:
-        rows.append(["-" if rec[key] is None else fmt.format(rec[key]) for _, key, fmt in columns])
+        rows.append([cell(rec.get(key), fmt) for _, key, fmt in columns])
     widths = [max(len(row[i]) for row in rows) for i in range(len(columns))]
-    lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)) for row in rows]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
+    for rec in records:
+        who = f"simulation {rec['simulation']} ({rec['method']})"
+        if rec["status"] == "diverged":
+            lines.append(f"{who}: {rec['message']}; no result (shown as -)")
+        elif rec["status"] not in SUCCESSFUL:
+            lines.append(f"{who}: did not succeed: {rec['message']}")
+        if rec["status"] != "diverged" and rec["certified"] is False:
+            gap = rec.get("certificate_gap")
+            gap = "not finite" if gap is None else f"{gap:.1e}"
+            lines.append(
+                f"{who}: certificate FAILED: e_T {cell(rec['error_final'], '{:.3e}')} on the "
+                f"solver's grid, {cell(rec['error_certified'], '{:.3e}')} re-integrated "
+                f"accurately (relative gap {gap}): the result does not survive re-integration"
+            )
     return "\n".join(line.rstrip() for line in lines)
 
 
@@ -307,9 +545,56 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
 
 
 class _Parser(argparse.ArgumentParser):
+    commands: dict[str, argparse.ArgumentParser]  # the sub-command parsers (top level only)
+
     def error(self, message: str):
         # One line on stderr, exit status 2 (argparse prints the whole usage otherwise).
-        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+        message = " ".join(message.split())
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Wraps at spaces only: argparse's default breaks after hyphens ("gauss-" / "newton").
+
+    Arguments' help is refilled; the description and epilog keep their lines, each wrapped
+    on its own, a table row (``  name  text``) with its text's indent.
+    """
+
+    _ROW = re.compile(r"(\s*\S+\s{2,})(\S.*)")
+
+    def _split_lines(self, text, width):
+        text = self._whitespace_matcher.sub(" ", text).strip()
+        return textwrap.wrap(text, width, break_on_hyphens=False, break_long_words=False)
+
+    def _fill_text(self, text, width, indent):
+        out = []
+        for line in text.splitlines():
+            row = self._ROW.fullmatch(line)
+            if row:
+                head, body = row.groups()
+            else:
+                head, body = line[: len(line) - len(line.lstrip())], line.strip()
+            out.append(
+                textwrap.fill(
+                    body,
+                    width,
+                    initial_indent=indent + head,
+                    subsequent_indent=indent + " " * len(head),
+                    break_on_hyphens=False,
+                    break_long_words=False,
+                )
+                if body
+                else ""
+            )
+        return "\n".join(out)
+
+
+def _table(rows: Sequence[tuple[str, str]]) -> str:
+    width = max(len(name) for name, _ in rows) + 2
+    return "\n".join(f"  {name:<{width}}{text}" for name, text in rows)
+
+
+EXIT_EPILOG = "exit status:\n" + _table([(str(code), text) for code, text in EXIT_CODES.items()])
 
 
 def _simulation_number(text: str) -> int:
@@ -345,9 +630,17 @@ def _gamma(text: str) -> float:
     try:
         g = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number γ > 0, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected a number γ in [{GAMMA_RANGE[0]:g}, {GAMMA_RANGE[1]:g}], got {text!r}"
+        ) from None
     if not (math.isfinite(g) and g > 0):
         raise argparse.ArgumentTypeError(f"γ must be a finite number > 0, got {text!r}")
+    low, high = GAMMA_RANGE
+    if not low <= g <= high:
+        raise argparse.ArgumentTypeError(
+            f"γ must lie in [{low:g}, {high:g}], got {text!r}: the θ-flow depends on γθ only, "
+            "so other values change nothing but push θ toward float64's limits"
+        )
     return g
 
 
@@ -390,6 +683,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="trajrep",
         description="Trajectory reproduction and tracking by the Jacobian pseudo-inverse θ-flow.",
+        formatter_class=_HelpFormatter,
+        epilog=EXIT_EPILOG,
     )
     parser.add_argument("--version", action="version", version=f"trajrep {trajrep.__version__}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -403,13 +698,23 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"time-grid intervals N, N + 1 control samples (default {DEFAULT_SAMPLES})",
     )
     common.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    common.add_argument(
+        "--verbose",
+        action="store_true",
+        help="print where the time goes on stderr: the startup (Python and the imports of "
+        "jax and trajrep) and, per simulation, the first call (trace + compile + solve), the "
+        "solve alone (a second, compiled call) and the certification",
+    )
 
     rep = commands.add_parser(
         "reproduce",
         parents=[common],
         help="run the paper's simulations; write figures and summary.json",
         description="Run the paper's simulations (θ-flow, class 4) and write the figures "
-        "of its Figs. 3-15 as PNG plus summary.json.",
+        "of its Figs. 3-15 as PNG plus summary.json. The files are written whatever the "
+        "outcome; the exit status reports any simulation that did not succeed.",
+        formatter_class=_HelpFormatter,
+        epilog=EXIT_EPILOG,
     )
     rep.add_argument(
         "simulation",
@@ -422,33 +727,65 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=Path("results"), metavar="DIR", help="default results/"
     )
 
+    k1 = ", ".join(K1_ONLY)
+    method_rows = [
+        (m.name, m.description + (" [K1 only]" if m.k1_only else "")) for m in METHODS.values()
+    ]
     sol = commands.add_parser(
         "solve",
         parents=[common],
         help="solve one simulation and print a short table",
-        description="Solve one of the paper's simulations and print a short table.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="methods:\n" + "\n".join(f"  {m.name:<16}{m.description}" for m in METHODS.values()),
+        description="Solve one of the paper's simulations and print a short table: the "
+        "status and the stop rule that fired, the errors, whether the result survives an "
+        "accurate re-integration (certified ok/FAIL), the timings. '-' marks a value that "
+        "does not exist (a diverged solve has no result).",
+        usage="trajrep solve [-h] K [--method NAME] [--samples N] [--gamma G] [--rho R]\n"
+        "                     [--multistart K] [--seed S] [--json FILE] [--quiet] [--verbose]\n"
+        "       (K = 1, 2 or 3; --simulation K is the same)",
+        formatter_class=_HelpFormatter,
+        epilog="methods (--method NAME):\n"
+        + _table(method_rows)
+        + "\n[K1 only]: minimises the scalar task map K1, so Simulations 1 and 3 only "
+        "(Simulation 2 tracks with the vector map K2).\n\n" + EXIT_EPILOG,
+    )
+    sol.add_argument(
+        "simulation",
+        nargs="?",
+        type=_simulation_number,
+        default=None,
+        metavar="K",
+        help="the paper's simulation: 1, 2 or 3",
     )
     sol.add_argument(
         "--simulation",
+        dest="simulation_option",
         type=_simulation_number,
-        required=True,
+        default=None,
         metavar="K",
-        help="the paper's simulation: 1, 2 or 3",
+        help="the same as the positional K",
     )
     sol.add_argument(
         "--method",
         type=_method,
         default=METHODS["flow"],
         metavar="NAME",
-        help=f"one of {', '.join(METHODS)} (default flow)",
+        help=f"one of {', '.join(METHODS)} (default flow); {k1} minimise K1: Simulations 1 "
+        "and 3 only",
     )
     sol.add_argument(
-        "--gamma", type=_gamma, default=None, metavar="G", help="decay rate γ (default: paper's)"
+        "--gamma",
+        type=_gamma,
+        default=None,
+        metavar="G",
+        help=f"decay rate γ of the θ-flow methods, in [{GAMMA_RANGE[0]:g}, {GAMMA_RANGE[1]:g}] "
+        "(default: the paper's, 3 for Simulation 1, 4 for Simulations 2 and 3)",
     )
     sol.add_argument(
-        "--rho", type=_rho, default=0.0, metavar="R", help="control penalty ρ ≥ 0 (default 0)"
+        "--rho",
+        type=_rho,
+        default=0.0,
+        metavar="R",
+        help="control penalty (ρ/2)||u||² on K1, ρ ≥ 0 (default 0; Simulations 1 and 3 only)",
     )
     sol.add_argument(
         "--multistart",
@@ -461,7 +798,30 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=_positive_int("--seed", 0), default=0, metavar="S", help="multistart seed"
     )
     sol.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the record")
+    parser.commands = {"reproduce": rep, "solve": sol}
     return parser
+
+
+def _resolve_solve_arguments(args, sub: argparse.ArgumentParser) -> None:
+    """One simulation from the positional K and ``--simulation K``; the checks that need
+    several arguments. Errors go through ``sub.error`` (one line, exit status 2)."""
+    positional, option = args.simulation, args.simulation_option
+    if positional is None and option is None:
+        sub.error("the simulation is required: trajrep solve K or --simulation K (K = 1, 2, 3)")
+    if positional is not None and option is not None and positional != option:
+        sub.error(
+            f"argument --simulation: {option} conflicts with the positional simulation "
+            f"{positional}: give one"
+        )
+    args.simulation = positional if positional is not None else option
+    if args.gamma is not None and not args.method.is_theta_flow:
+        flows = ", ".join(m.name for m in METHODS.values() if m.is_theta_flow)
+        sub.error(
+            f"argument --gamma: the decay rate applies to the θ-flow methods ({flows}); "
+            f"--method {args.method.name} has none"
+        )
+    if args.json is not None and args.json.is_dir():
+        sub.error(f"argument --json: {str(args.json)!r} is a directory, expected a file name")
 
 
 # --------------------------------------------------------------------------- commands
@@ -471,6 +831,54 @@ def _progress_bar(total: int, quiet: bool):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, disable=quiet, file=sys.stderr, unit="phase", leave=False)
+
+
+def _say(text: str) -> None:
+    """A ``--verbose`` line on stderr (through tqdm, which keeps a live bar intact)."""
+    from tqdm.auto import tqdm
+
+    tqdm.write(f"trajrep: {text}", file=sys.stderr)
+
+
+def _seconds(x: float | None, digits: int = 2) -> str:
+    return "?" if x is None else f"{x:.{digits}f} s"
+
+
+def _startup(args) -> None:
+    """``--verbose``: the startup, and the JAX backend's initialisation (timed here)."""
+    if not args.verbose:
+        return
+    t0 = time.perf_counter()
+    backend = jax.default_backend()
+    backend_s = time.perf_counter() - t0
+    _say(
+        f"startup {_seconds(STARTUP_S)} (process start to the CLI loaded: Python and the "
+        f"imports of jax and trajrep); jax {backend} backend initialised in "
+        f"{_seconds(backend_s, 3)}"
+    )
+
+
+def _timings(args, rec: dict[str, Any], extra: str = "") -> None:
+    if args.verbose:
+        _say(
+            f"simulation {rec['simulation']} ({rec['method']}): first call "
+            f"{_seconds(rec['first_call_s'])} (trace + compile + solve), solve "
+            f"{_seconds(rec['solve_s'], 3)} (a second, compiled call), certification "
+            f"{_seconds(rec['certify_s'])} (compile + accurate re-integration){extra}"
+        )
+
+
+def _finish(args) -> None:
+    if args.verbose:
+        _say(f"total {_seconds(_process_age())} since the process started")
+
+
+def _write(path: Path, text: str) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError as exc:
+        raise UsageError(f"cannot write {str(path)!r}: {_one_line(exc)}") from None
 
 
 def _reproduce(args) -> int:
@@ -483,7 +891,10 @@ def _reproduce(args) -> int:
 
     method = METHODS["flow"]
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"argument --out: cannot create {str(out)!r}: {_one_line(exc)}") from None
     records, written = [], []
     start = time.perf_counter()
     with _progress_bar(3 * len(args.simulation), args.quiet) as bar:
@@ -497,12 +908,15 @@ def _reproduce(args) -> int:
             sim, sol, rec = run(k, method, args.samples, progress=phase)
             bar.update()
             bar.set_description(f"simulation {k}: plotting")
+            t0 = time.perf_counter()
             rec["figures"] = []
-            for name, fig in plot.figures_for(sim, sol).items():
+            certified = rec.get("error_certified")
+            for name, fig in plot.figures_for(sim, sol, certified=certified).items():
                 path = out / f"sim{k}_{name}.png"
                 fig.savefig(path, dpi=100)
                 plt.close(fig)
                 rec["figures"].append(path.name)
+            _timings(args, rec, f", figures {_seconds(time.perf_counter() - t0)}")
             written += rec["figures"]
             records.append(rec)
             bar.update()
@@ -511,15 +925,18 @@ def _reproduce(args) -> int:
         "method": method.name,
         "samples": args.samples,
         "wall_s": time.perf_counter() - start,
+        "exit_status": exit_status(records),
         "simulations": records,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     print(format_table(records))
     print(f"wrote {len(written)} figures and summary.json to {out}/")
-    return 0
+    return exit_status(records)
 
 
 def _solve(args) -> int:
+    # The input checks first: a usage error is one line, with no progress bar around it.
+    prepare(args.simulation, args.method, args.samples, args.gamma, rho=args.rho)
     with _progress_bar(3, args.quiet) as bar:
 
         def phase(name):
@@ -538,11 +955,11 @@ def _solve(args) -> int:
             seed=args.seed,
         )
         bar.update()
+    _timings(args, rec)
     print(format_table([rec]))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rec, indent=2) + "\n")
-    return 0
+        _write(args.json, json.dumps(rec, indent=2) + "\n")
+    return exit_status([rec])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -552,11 +969,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv: the arguments (default ``sys.argv[1:]``).
 
     Returns:
-        The exit status (0); argument errors exit with status 2.
+        The exit status (:data:`EXIT_CODES`): 0 success, 3 a solve did not succeed,
+        4 a result failed its certificate. Usage errors (bad arguments, or trajrep's
+        input checks rejecting the problem) print one line on stderr and raise
+        ``SystemExit(2)``.
     """
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    sub = parser.commands[args.command]
+    if args.command == "solve":
+        _resolve_solve_arguments(args, sub)
     # The paper's errors fall by 10 decades: float32 cannot follow them.
     jax.config.update("jax_enable_x64", True)
-    if args.command == "reproduce":
-        return _reproduce(args)
-    return _solve(args)
+    _startup(args)
+    try:
+        status = _reproduce(args) if args.command == "reproduce" else _solve(args)
+    except UsageError as exc:
+        sub.error(str(exc))
+    _finish(args)
+    return status

@@ -181,15 +181,22 @@ def plot_outputs(sim: Simulation, sol: Solution) -> Figure:
     return _against_desired(sim, sol, tuple(range(r)), "output trajectories")
 
 
-def plot_convergence(sim: Simulation, sol: Solution, gamma: float | None = None) -> Figure:
+def plot_convergence(
+    sim: Simulation, sol: Solution, gamma: float | None = None, certified: float | None = None
+) -> Figure:
     """``e_T`` against θ on a log axis with the decay law ``e_T(0) e^{-γθ}`` (11).
 
-    For the vector map K2 each component and their sum are drawn (Figs. 6, 9, 15).
+    For the vector map K2 each component and their sum are drawn (Figs. 6, 9, 15). A
+    dotted vertical line marks where the error leaves the law (by more than 0.1 in log
+    units), the title says how the flow ended and by which rule, and ``certified`` (the
+    tracking error of the final control re-integrated accurately, :func:`trajrep.certify`)
+    is drawn beside the discrete one at the end.
 
     Args:
         sim: the simulation.
         sol: its solution.
         gamma: the γ the solve used (default ``sim.gamma``).
+        certified: the certified final error, if known.
     """
     gamma = sim.gamma if gamma is None else gamma
     lab = _labels(sim, sol)
@@ -212,17 +219,33 @@ def plot_convergence(sim: Simulation, sol: Solution, gamma: float | None = None)
         label=rf"$e_T(0)\,e^{{-{gamma:g}\theta}}$",
         **_DESIRED,
     )
+    if theta.size > 1 and total[0] > 0:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lag = np.log(total / total[0]) + gamma * theta
+        off = np.flatnonzero(~(lag <= 0.1))
+        if off.size:
+            ax.axvline(theta[off[0]], color="0.4", linestyle=":", linewidth=1.2,
+                       label=f"leaves the law (θ = {theta[off[0]]:.2f})")  # fmt: skip
+    if certified is not None and theta.size:
+        ax.semilogy([theta[-1]], [certified], marker="x", color="k", markersize=9,
+                    linestyle="none", label=f"certified {certified:.3g}")  # fmt: skip
     ax.set_xlabel("θ [-]")
     ax.set_ylabel("$e_T$ (log scale)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(loc="best", fontsize="small")
-    ax.set_title(f"{_prefix(sim)}: algorithm convergence (γ = {gamma:g}, {sol.status_name})")
+    ax.set_title(
+        f"{_prefix(sim)}: algorithm convergence (γ = {gamma:g}, "
+        f"{sol.status_name}: {sol.reason_name})"
+    )
     fig.tight_layout()
     return fig
 
 
-def figures_for(sim: Simulation, sol: Solution, gamma: float | None = None) -> dict[str, Figure]:
-    """All figures of a solve, by name (``controls``, ``path``, ``errors``, ...).
+def figures_for(
+    sim: Simulation, sol: Solution, gamma: float | None = None, certified: float | None = None
+) -> dict[str, Figure]:
+    """All figures of a solve, by name (``controls``, ``path``, ``errors``, ...);
+    ``certified`` goes to :func:`plot_convergence`.
 
     The unicycle gets ``states_position`` and ``states_orientation`` (Figs.
     13-14); other systems get ``outputs``; ``path`` needs two outputs.
@@ -236,5 +259,5 @@ def figures_for(sim: Simulation, sol: Solution, gamma: float | None = None) -> d
         figs["states_orientation"] = plot_states_orientation(sim, sol)
     else:
         figs["outputs"] = plot_outputs(sim, sol)
-    figs["convergence"] = plot_convergence(sim, sol, gamma)
+    figs["convergence"] = plot_convergence(sim, sol, gamma, certified)
     return figs

@@ -6,6 +6,7 @@
 * ``_lq_model.py``: the Gauss-Newton (LQ) model of the discrete problem, shared by
   the Riccati solvers.
 * ``theta_flow.py``: the paper's θ-flow (13) (diffrax owns its loop).
+* ``rosenbrock.py``: its linearly implicit θ integrator (a diffrax solver).
 * ``gauss_newton.py``: Gauss-Newton and Levenberg-Marquardt (single shooting).
 * ``multiple_shooting.py``: lifted Gauss-Newton / SQP with a filter.
 * ``optax_minimiser.py``: optax optimisers (L-BFGS, Adam) in the L2 geometry.
@@ -18,4 +19,5 @@ from .gauss_newton import GaussNewton as GaussNewton
 from .gauss_newton import LevenbergMarquardt as LevenbergMarquardt
 from .multiple_shooting import MultipleShooting as MultipleShooting
 from .optax_minimiser import OptaxMinimiser as OptaxMinimiser
+from .rosenbrock import RosenbrockW as RosenbrockW
 from .theta_flow import ThetaFlow as ThetaFlow

@@ -18,24 +18,31 @@ that makes the decay law hold. That speed is what makes its end hard:
   realises the rate ``γ rho``, ``rho = 1^T Gamma (Gamma + eps^2)^{-1} e /
   1^T e`` in ``(0, 1]``.
 * The flow turns stiff as ``||alpha||^2 / e_T`` falls (its stiffness is about
-  ``γ e_T λ_max(H) / ||alpha||^2``), on reproduction problems too through the
-  conditioning of the Gauss-Newton matrix. An explicit adaptive solver
-  (Tsit5) follows the exponential stretch with few steps, then needs ever
-  smaller ``Δθ``. An implicit θ solver would need the Jacobian of the flow
-  field (dim p squared, or a Krylov solve per stage); we stop instead.
+  ``γ e_T λ_max(H) / ||alpha||^2``, ``H`` the Gauss-Newton Hessian), on
+  reproduction problems too through the conditioning of ``H``. An explicit
+  adaptive solver (Tsit5, the paper's ode45) follows the exponential stretch
+  with few steps, then needs ever smaller ``Δθ``. The linearly implicit θ
+  integrator (:class:`~trajrep.RosenbrockW`, module
+  :mod:`trajrep._solver.rosenbrock`) takes exactly that stiff part as its ``W``,
+  solved in O(N) by the Riccati recursion, and follows the flow to its end.
 
-So the solve ends as ``SATURATED`` when the error has stopped falling at a
-useful rate: ``rho < saturation`` (reason ``RATE``), or ``e_T`` lags the
-decay law by more than ``law_tolerance`` in log units (``LAW``); as
-``STALLED`` when the adaptive ``Δθ`` must fall below ``dtheta_min / γ`` (one
-step would lower ``e_T`` by less than ``dtheta_min``: ``STEP_FLOOR``). It
-ends as ``CONVERGED`` at ``target_atol + target_rtol e_T(0)`` (``TARGET``);
-as ``DIVERGED`` on non-finite values (``NONFINITE``) or an error above
-``divergence * e_T(0)`` (``GROWTH``, also when the smallest allowed step
-blows up); as ``MAX_STEPS`` on the step budget (``BUDGET``) and
-``THETA_MAX`` at the θ horizon (``HORIZON``). The well-posed alternative that
-reaches the optimum is a penalised task map with :class:`trajrep.GaussNewton`
-or :class:`trajrep.OptaxMinimiser`.
+Stops, each with its own status and reason (:class:`~trajrep.StopReason`):
+``CONVERGED`` at ``target_atol + target_rtol e_T(0)`` (``TARGET``);
+``SATURATED`` when the error no longer follows the decay law (11): the damped
+flow's rate ``rho < saturation`` (``RATE``), the last step's realised rate below
+``saturation`` times the law's (``STEP_RATE``), or a lag behind the law of more
+than ``law_tolerance`` in log units (``LAW``); ``UNRESOLVED`` when the discrete
+error and a finer re-integration of the same control part by more than
+``grid_tolerance`` (``GRID``: lower discrete errors would come from a control
+that exploits the grid; checked every ``grid_check_every`` accepted steps);
+``STALLED`` when an explicit solver's adaptive ``Δθ`` must fall below
+``dtheta_min / γ`` (``STEP_FLOOR``); ``DIVERGED`` on non-finite values
+(``NONFINITE``) or an error above ``divergence * e_T(0)`` (``GROWTH``);
+``MAX_STEPS`` on the step budget (``BUDGET``) and ``THETA_MAX`` at the θ
+horizon (``HORIZON``). The explicit path has the paper's rules only (no grid or
+step-rate rule), so that its runs stay as they were. The well-posed alternative
+that reaches the optimum of a tracking problem is a penalised task map with
+:class:`trajrep.GaussNewton` or :class:`trajrep.MultipleShooting`.
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ import math
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -61,6 +69,9 @@ from .._jacobian import Linearisation, linearise, pseudo_inverse
 from .._problem import Problem
 from .._solution import Solution, StopReason, build_solution
 from ._base import AbstractSolver
+from .rosenbrock import FlowModel, RosenbrockW, fine_tracking_error, output_error_norm
+
+_SOLVER = "a diffrax solver (e.g. trajrep.RosenbrockW() or diffrax.Tsit5())"
 
 
 def _stages(solver) -> int:
@@ -75,28 +86,45 @@ def _stages(solver) -> int:
 class ThetaFlow(AbstractSolver):
     """The Jacobian pseudo-inverse θ-flow (13), the paper's algorithm.
 
-    The four computation classes of the paper (Sec. 4) are: explicit Euler
-    with a fixed ``dtheta`` (``theta_solver=diffrax.Euler()``) or an adaptive
-    higher-order solver (default ``diffrax.Tsit5()``, like MATLAB's ode45),
-    each on a parametric or non-parametric control (the problem's ``control``).
+    The θ integrator is a diffrax solver over the flattened control: the paper's
+    explicit adaptive ``diffrax.Tsit5()`` (default, like MATLAB's ode45), which stops
+    where the flow turns stiff, or :class:`~trajrep.RosenbrockW` (ROS34PW2, adaptive),
+    linearly implicit, which runs the flow to its end (``trajrep solve`` and
+    ``trajrep reproduce`` use it). The paper's four computation classes (Sec. 4) are a
+    fixed ``dtheta`` (classes 1 and 2: ``RosenbrockW("euler")`` or the explicit
+    ``diffrax.Euler()``) or an adaptive solver (classes 3 and 4), each on a parametric
+    or non-parametric control (the problem's ``control``).
 
     Attributes:
         gamma: decay rate ``γ > 0`` of the error along θ, eq. (11).
-        theta_solver: the diffrax solver over θ.
+        theta_solver: the θ integrator: an explicit diffrax solver (default Tsit5) or
+            :class:`~trajrep.RosenbrockW`.
         dtheta: fixed Δθ; ``None`` means adaptive (a ``PIDController``).
-        rtol, atol: tolerances of the adaptive θ integrator.
-        dtheta_min: with an adaptive θ integrator, the solve ends as
-            saturated when the step ``Δθ`` must fall below ``dtheta_min / γ``,
-            i.e. when one step can lower ``e_T`` by less than a fraction
-            ``dtheta_min`` (the flow has turned stiff). ``None`` disables it.
+        rtol, atol: tolerances of the adaptive θ integrator; ``None``: ``3e-3`` on the
+            output-space error of :class:`~trajrep.RosenbrockW` (relative to the
+            residual; no ``atol``), ``1e-6`` / ``1e-9`` for an explicit solver.
+        dtheta_min: the solve ends as stalled when the adaptive ``Δθ`` must fall below
+            ``dtheta_min / γ`` (one step would lower ``e_T`` by less than a fraction
+            ``dtheta_min``). ``"auto"`` (default): ``0.01`` for an explicit solver,
+            none for a linearly implicit one; ``None``: none.
         damping: ``eps^2 / (kappa_0 e_T)``, the singularity-robust damping
             relative to the initial ratio ``kappa_0`` of ``mean eig Gamma`` to ``e_T``.
-        saturation: the ``rho`` below which the solve ends as saturated.
+        saturation: the ``rho`` (and, for a linearly implicit step, the last step's
+            realised fraction of the law's rate) below which the solve ends as saturated.
         law_tolerance: the solve also ends as saturated when
-            ``log(e_T / (e_T(0) exp(-γθ))) > law_tolerance``: the error no
-            longer follows the decay law (11).
+            ``log(e_T / (e_T(0) exp(-γθ))) > law_tolerance``: the error no longer
+            follows the decay law (11) (not used by a linearly implicit step with a
+            fixed ``dtheta``, which follows its own discrete law).
         target_rtol, target_atol: the solve ends as converged when
-            ``sum(e_T) <= target_atol + target_rtol * sum(e_T(0))``.
+            ``sum(e_T) <= target_atol + target_rtol * sum(e_T(0))``; ``target_atol``
+            ``None`` (default) means ``1e-20 * max(1/2 ∫ y_d^T W y_d dt, e_T(0))``, a
+            residual of ``1e-10`` on the task's own scale (so that a start at the
+            exact solution ends converged).
+        grid_tolerance: a linearly implicit flow ends as unresolved before the discrete
+            tracking error and a re-integration with ``grid_substeps`` RK4 steps per
+            interval part by more than this fraction (``None``: never): it stops once
+            they part by half of it, checked every ``grid_check_every`` accepted steps
+            and at the end.
         theta_max: the θ horizon; ``None`` means ``2 ln(1/target_rtol) / γ``.
         divergence: ``sum(e_T) > divergence * sum(e_T(0))`` counts as diverged.
         max_steps: the θ-step budget (also the history length).
@@ -109,14 +137,17 @@ class ThetaFlow(AbstractSolver):
     gamma: float | Array = 1.0
     theta_solver: diffrax.AbstractSolver = diffrax.Tsit5()
     dtheta: float | None = None
-    rtol: float = 1e-6
-    atol: float = 1e-9
-    dtheta_min: float | None = 0.01
+    rtol: float | None = None
+    atol: float | None = None
+    dtheta_min: float | str | None = "auto"
     damping: float | Array = 1e-6
     saturation: float = 0.5
     law_tolerance: float = 0.5
     target_rtol: float = 1e-10
-    target_atol: float = 0.0
+    target_atol: float | None = None
+    grid_tolerance: float | None = 0.01
+    grid_check_every: int = eqx.field(static=True, default=10)
+    grid_substeps: int = eqx.field(static=True, default=4)
     theta_max: float | None = None
     divergence: float = 1e3
     max_steps: int = eqx.field(static=True, default=2048)
@@ -125,21 +156,60 @@ class ThetaFlow(AbstractSolver):
 
     def __check_init__(self):
         check_positive("gamma", self.gamma)
-        check_positive("rtol", self.rtol)
-        check_positive("atol", self.atol)
+        check_positive("rtol", self.rtol, optional="the θ integrator's default")
+        check_positive("atol", self.atol, optional="the θ integrator's default")
         check_positive("dtheta", self.dtheta, optional="adaptive")
-        check_positive("dtheta_min", self.dtheta_min, optional="no stiffness stop")
+        if not (isinstance(self.dtheta_min, str) and self.dtheta_min == "auto"):
+            check_positive("dtheta_min", self.dtheta_min, optional="no stiffness stop")
         check_nonnegative("damping", self.damping)
         check_fraction("saturation", self.saturation)
         check_positive("law_tolerance", self.law_tolerance)
         check_fraction("target_rtol", self.target_rtol)
-        check_nonnegative("target_atol", self.target_atol)
+        if self.target_atol is not None:
+            check_nonnegative("target_atol", self.target_atol)
+        check_positive("grid_tolerance", self.grid_tolerance, optional="no grid check")
+        check_int("grid_check_every", self.grid_check_every)
+        check_int("grid_substeps", self.grid_substeps, low=2)
         check_positive("theta_max", self.theta_max, optional="2 ln(1/target_rtol) / gamma")
         check_number("divergence", self.divergence, low=1.0, expect="a finite number > 1")
         check_int("max_steps", self.max_steps)
-        check_instance("theta_solver", self.theta_solver, diffrax.AbstractSolver,
-                       "a diffrax solver (e.g. diffrax.Tsit5())")  # fmt: skip
+        check_instance("theta_solver", self.theta_solver, diffrax.AbstractSolver, _SOLVER)
         check_instance("integrator", self.integrator, AbstractIntegrator, INTEGRATOR)
+        if self.linearly_implicit and self.dtheta is None and not self.theta_solver.adaptive:
+            raise ValueError(
+                f"RosenbrockW({self.theta_solver.method!r}) has no error estimate: give a "
+                "fixed dtheta (or use the adaptive 'ros34pw2')"
+            )
+
+    @property
+    def linearly_implicit(self) -> bool:
+        """Whether the θ integrator is linearly implicit (its W is the flow's stiff part)."""
+        return isinstance(self.theta_solver, RosenbrockW)
+
+    def _floor(self) -> float | None:
+        if isinstance(self.dtheta_min, str):  # "auto"
+            return None if self.linearly_implicit else 0.01
+        return self.dtheta_min
+
+    def check(self, problem: Problem) -> None:
+        sampled = hasattr(problem.control, "interval_jacobians")
+        if self.linearly_implicit and sampled and not self.integrator.has_structured_adjoint:
+            raise TypeError(
+                "RosenbrockW on a sampled control needs the per-step Jacobians of "
+                f"RK4(adjoint='structured'); got {self.integrator!r}. Use "
+                "theta_solver=diffrax.Tsit5() with this integrator."
+            )
+
+    def target(self, problem: Problem, e0: Array) -> Array:
+        """The converged threshold ``target_atol + target_rtol * e_T(0)``."""
+        if self.target_atol is not None:
+            atol = jnp.asarray(self.target_atol, e0.dtype)
+        else:
+            grid, r = problem.grid, problem.system.output_dim
+            zeros = jnp.zeros((grid.num_steps + 1, r), e0.dtype)
+            scale = jnp.sum(problem.task.errors(grid.ts, grid.trapezoid_weights, zeros))
+            atol = 1e-20 * jnp.maximum(scale, e0)
+        return atol + self.target_rtol * e0
 
     def _eps2_per_error(self, lin0: Linearisation):
         # eps^2 = damping * kappa_0 * sum(e_T), kappa_0 = mean eig(Gamma_0) / sum(e_T(0)):
@@ -156,12 +226,17 @@ class ThetaFlow(AbstractSolver):
         return jnp.sum(fall) / jnp.sum(e)
 
     def run(self, problem: Problem, p0: Array) -> Solution:
+        if self.linearly_implicit:
+            return self._run_linearly_implicit(problem, p0)
+        return self._run_explicit(problem, p0)
+
+    def _run_explicit(self, problem: Problem, p0: Array) -> Solution:
         integ = self.integrator
         shape = p0.shape
         lin0 = linearise(problem, integ, p0)
         e0 = jnp.sum(lin0.errors)
         c_eps = self._eps2_per_error(lin0)
-        target = self.target_atol + self.target_rtol * e0
+        target = self.target(problem, e0)
         gamma = jnp.asarray(self.gamma, dtype=p0.dtype)
 
         def direction(lin):
@@ -202,9 +277,9 @@ class ThetaFlow(AbstractSolver):
             # dtmin without force_dtmin ends the solve (dt_min_reached) once the
             # flow has turned so stiff that a step lowers e_T by < γ dtheta_min.
             controller = diffrax.PIDController(
-                rtol=self.rtol,
-                atol=self.atol,
-                dtmin=self.dtheta_min / gamma if self.dtheta_min and self.stop_rules else None,
+                rtol=1e-6 if self.rtol is None else self.rtol,
+                atol=1e-9 if self.atol is None else self.atol,
+                dtmin=self._floor() / gamma if self._floor() and self.stop_rules else None,
                 force_dtmin=False,
             )
             dt0 = 0.05 / gamma
@@ -233,7 +308,7 @@ class ThetaFlow(AbstractSolver):
         p = x_end[0].reshape(shape)
         lin, e, rate, saturated, bad = verdict(theta_end[0], p)
         # At dt_min: stiff (the smallest step is fine) or blowing up (it is not)?
-        probe = p.ravel() + (self.dtheta_min or 0.0) / gamma * direction(lin)
+        probe = p.ravel() + (self._floor() or 0.0) / gamma * direction(lin)
         e_probe = jnp.sum(integ.errors(problem, probe.reshape(shape))[0])
         blows_up = ~jnp.isfinite(e_probe) | (e_probe > self.divergence * e0)
         result = sol.result
@@ -281,6 +356,170 @@ class ThetaFlow(AbstractSolver):
             reason=reason,
             num_steps=accepted,
             num_rejected=rejected,
+            num_evaluations=evals,
+            progress_label="theta",
+        )
+
+    def _run_linearly_implicit(self, problem: Problem, p0: Array) -> Solution:
+        """The flow by :class:`~trajrep.RosenbrockW`, with the grid and step-rate rules."""
+        integ = self.integrator
+        shape, dtype = p0.shape, p0.dtype
+        gamma = jnp.asarray(self.gamma, dtype)
+        lin0 = linearise(problem, integ, p0)
+        e0 = jnp.sum(lin0.errors)
+        target = self.target(problem, e0)
+        done0 = e0 <= target  # e.g. a start at the exact solution: no step to take
+        c_eps = self._eps2_per_error(lin0)
+        c_eps = jnp.where(jnp.isfinite(c_eps), c_eps, 0.0)
+        model = FlowModel(problem, gamma, c_eps, integ)
+        solver = eqx.tree_at(
+            lambda s: s.model, self.theta_solver, model, is_leaf=lambda x: x is None
+        )
+        fixed = self.dtheta is not None
+        # The law a step is judged against: e_T(0) exp(-γθ); a fixed linearly implicit
+        # Euler step follows its own discrete law e_T(0) (1 + γΔθ)^-k instead.
+        if fixed and self.theta_solver.method == "euler":
+            rate_ref = jnp.log1p(gamma * self.dtheta) / self.dtheta
+        else:
+            rate_ref = gamma
+        # Fixed steps: no cumulative-lag rule (their first, nonlinear steps fall behind any
+        # fixed law while the iteration converges) and a lower step-rate floor.
+        law_tol = jnp.inf if fixed else self.law_tolerance
+        step_floor_rate = 0.1 if fixed else self.saturation
+
+        def lag(theta, e):
+            return jnp.log(e / e0) + rate_ref * theta
+
+        def step_rate(theta, y, e):
+            # The last accepted step's -Δ log e_T / (rate Δθ): 1 on the law.
+            dth = theta - y["t0"]
+            ok = dth > 0
+            return jnp.where(ok, jnp.log(y["e"] / e) / (rate_ref * jnp.where(ok, dth, 1.0)), 1.0)
+
+        def unresolved(p):
+            e_grid = jnp.sum(integ.tracking_errors(problem, p)[0])
+            e_fine = fine_tracking_error(problem, p, self.grid_substeps)
+            gap = jnp.abs(e_fine - e_grid) / jnp.maximum(jnp.abs(e_fine), jnp.finfo(dtype).tiny)
+            # Half the tolerance: the gap grows between two checks, and the control
+            # reported must still be resolved to grid_tolerance.
+            return gap > 0.5 * self.grid_tolerance
+
+        def stop(theta, y, args, **kwargs):
+            p = y["p"].reshape(shape)
+            e = jnp.sum(integ.errors(problem, p)[0])
+            bad = ~jnp.isfinite(e) | (e > self.divergence * e0)
+            saturated = (lag(theta, e) > law_tol) | (y["rho"] < self.saturation)
+            saturated = saturated | (step_rate(theta, y, e) < step_floor_rate)
+            out = bad | (e <= target) | saturated
+            if self.grid_tolerance is not None:
+                k = y["n"].astype(jnp.int32)
+                due = (k % self.grid_check_every == 0) & (k > 0)
+                out = out | jax.lax.cond(due, lambda: unresolved(p), lambda: jnp.asarray(False))
+            return out
+
+        def field(theta, y, args):
+            zero = jnp.zeros((), dtype)
+            return dict(p=model.field(y["p"]), n=zero, rho=zero, e=zero, t0=zero, r=zero)
+
+        def save(theta, y, args):
+            return integ.errors(problem, y["p"].reshape(shape))[0]
+
+        theta_max = self.theta_max
+        if theta_max is None:
+            theta_max = 2.0 * math.log(1.0 / self.target_rtol) / gamma
+        if fixed:
+            controller, dt0 = diffrax.ConstantStepSize(), self.dtheta
+        else:
+            controller = diffrax.PIDController(
+                rtol=3e-3 if self.rtol is None else self.rtol,
+                atol=0.0 if self.atol is None else self.atol,
+                pcoeff=0.3,
+                icoeff=0.4,
+                dtmin=self._floor() / gamma if self._floor() and self.stop_rules else None,
+                force_dtmin=False,
+                norm=output_error_norm,
+            )
+            dt0 = 0.05 / gamma
+        zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
+        y0 = dict(p=p0.ravel(), n=zero, rho=one, e=e0, t0=zero, r=one)
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field),
+            solver,
+            t0=0.0,
+            t1=jnp.where(done0, 0.0, theta_max),
+            dt0=dt0,
+            y0=y0,
+            saveat=diffrax.SaveAt(
+                subs=[
+                    diffrax.SubSaveAt(t0=True, steps=True, fn=save),
+                    diffrax.SubSaveAt(t1=True),
+                ]
+            ),
+            stepsize_controller=controller,
+            event=diffrax.Event(stop) if self.stop_rules else None,
+            max_steps=self.max_steps,
+            throw=False,
+        )
+        theta_hist, theta_end = sol.ts
+        error_hist, y_end = sol.ys
+        theta_end = theta_end[0]
+        y_last = jax.tree_util.tree_map(lambda a: a[0], y_end)
+        p = y_last["p"].reshape(shape)
+        # The verdict, from a fresh linearisation at the end.
+        lin = linearise(problem, integ, p)
+        e = jnp.sum(lin.errors)
+        rho = jnp.where(done0, 1.0, model.realised_rate(lin.errors, lin.jacobian))
+        finite = jnp.isfinite(e) & jnp.all(jnp.isfinite(p)) & jnp.isfinite(rho)
+        grid_bad = jnp.asarray(False) if self.grid_tolerance is None else unresolved(p)
+        grid_bad = grid_bad & ~done0 & self.stop_rules
+        rate_low = (rho < self.saturation) | (y_last["rho"] < self.saturation)
+        step_low = jnp.where(done0, False, step_rate(theta_end, y_last, e) < step_floor_rate)
+        lagging = jnp.where(done0, False, lag(theta_end, e) > law_tol)
+        saturated = (rate_low | step_low | lagging) & self.stop_rules
+        result = sol.result
+        reason = jnp.select(
+            [
+                ~finite,
+                e > self.divergence * e0,
+                e <= target,
+                grid_bad,
+                saturated & rate_low,
+                saturated & step_low,
+                saturated,
+                result == diffrax.RESULTS.dt_min_reached,
+                result == diffrax.RESULTS.max_steps_reached,
+                result == diffrax.RESULTS.successful,
+            ],
+            [
+                StopReason.NONFINITE,
+                StopReason.GROWTH,
+                StopReason.TARGET,
+                StopReason.GRID,
+                StopReason.RATE,
+                StopReason.STEP_RATE,
+                StopReason.LAW,
+                StopReason.STEP_FLOOR,
+                StopReason.BUDGET,
+                StopReason.HORIZON,
+            ],
+            default=StopReason.INTEGRATOR,
+        ).astype(jnp.int32)
+        stats = sol.stats
+        # Rollout + adjoint evaluations: one per stage of every attempted step, plus the
+        # initial and final linearisations.
+        evals = solver.stages * stats["num_steps"] + 2
+        return build_solution(
+            problem,
+            p,
+            lin.errors,
+            lin.states,
+            progress=theta_hist,
+            error_history=error_hist,
+            error_initial=lin0.errors,
+            progress_final=theta_end,
+            reason=reason,
+            num_steps=stats["num_accepted_steps"],
+            num_rejected=stats["num_rejected_steps"],
             num_evaluations=evals,
             progress_label="theta",
         )

@@ -1,0 +1,145 @@
+"""The θ-flow runs to its end: the linearly implicit θ integrator and its stop rules.
+
+The linearly implicit θ integrator (``trajrep.RosenbrockW``, ROS34PW2) takes the
+flow's stiff part ``-γ M^{-1} H_c`` as its W and solves each stage by a factored
+Riccati recursion; the paper's explicit Tsit5 is compared where it matters. Small N here;
+the N = 1000 numbers are in ``benchmarks/flow.py``.
+"""
+
+import math
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import trajrep
+from benchmarks.flow import figure_eight, lane_change
+from trajrep._riccati import lq_factor, lq_solve, solve_lq
+
+jax.config.update("jax_enable_x64", True)
+
+N = 200
+
+
+IMPLICIT = dict(theta_solver=trajrep.RosenbrockW())
+
+
+def solve(problem, solver):
+    sol = trajrep.solve(problem, solver)
+    cert = trajrep.certify(problem, sol.control)
+    return sol, cert
+
+
+@pytest.fixture(scope="module")
+def sim2():
+    sim = trajrep.paper.simulation(2, N)
+    return (sim, *solve(sim.problem, sim.solver(**IMPLICIT)))
+
+
+def test_factored_riccati_equals_the_one_shot_solve():
+    rng = np.random.default_rng(0)
+    K, n, m, r = 12, 3, 2, 2
+    F = jnp.asarray(np.eye(n) + 0.1 * rng.standard_normal((K, n, n)))
+    P, Q = (jnp.asarray(0.1 * rng.standard_normal((K, n, m))) for _ in range(2))
+    D = jnp.asarray(rng.standard_normal((K + 1, r, n)))
+    A = rng.standard_normal((K + 1, m, m))
+    H = jnp.asarray(A @ np.swapaxes(A, 1, 2) + np.eye(m))
+    O = jnp.asarray(0.1 * rng.standard_normal((K, m, m)))
+    factor = lq_factor(F, P, Q, D, H, O)
+    for _ in range(2):  # one factorisation, several right-hand sides
+        g = jnp.asarray(rng.standard_normal((K + 1, m)))
+        zeros = jnp.zeros((K + 1, r))
+        _, du, _ = solve_lq(F, P, Q, jnp.zeros((K, n)), D, zeros, H, O, g, jnp.zeros(n))
+        np.testing.assert_allclose(lq_solve(factor, g), du, rtol=1e-12, atol=1e-12)
+
+
+def test_sim2_converges_on_the_decay_law(sim2):
+    sim, sol, cert = sim2
+    gamma = sim.gamma
+    assert sol.status == trajrep.Status.CONVERGED, sol.message
+    assert sol.reason == trajrep.StopReason.TARGET
+    e0, e1 = float(sol.error_initial.sum()), float(sol.error_final.sum())
+    assert e1 <= 1e-10 * e0
+    theta, e = sol.history()
+    rate = -np.polyfit(theta, np.log(e.sum(axis=1)), 1)[0]  # over the whole run
+    assert rate == pytest.approx(gamma, rel=0.02)
+    assert float(sol.theta_final) == pytest.approx(math.log(1e10) / gamma, rel=0.05)
+    # The interior control (t <= 0.8 T) is the exact 2π/T to 1e-3 (mean).
+    t = np.asarray(sol.ts)
+    interior = t <= 0.8 * t[-1]
+    err = np.abs(np.asarray(sol.controls)[interior] - 2 * np.pi / 5.0)
+    assert err.mean() <= 1e-3
+    assert bool(cert.ok)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_tracking_ends_with_a_reason_and_a_certified_error(k):
+    sim = trajrep.paper.simulation(k, N)
+    sol, cert = solve(sim.problem, sim.solver(**IMPLICIT))
+    explicit, _ = solve(sim.problem, sim.solver(theta_solver=diffrax.Tsit5()))
+    assert int(sol.status) in (trajrep.Status.SATURATED, trajrep.Status.UNRESOLVED), sol.message
+    assert sol.reason_name in ("rate", "step_rate", "law", "grid")
+    # Further down the law than the explicit θ integrator, which stalls on its step floor.
+    assert explicit.status == trajrep.Status.STALLED, explicit.message
+    assert float(sol.error_final[0]) < 0.6 * float(explicit.error_final[0])
+    assert float(sol.theta_final) > float(explicit.theta_final)
+    # The discrete and the certified error agree within 1 % at the end.
+    assert float(cert.relative_gap) <= 0.01
+
+
+@pytest.mark.parametrize(
+    "k, control, fixed",
+    [(2, None, False), (2, None, True), (2, "legendre", False), (2, "legendre", True)],
+    ids=["class4", "class2", "class3", "class1"],
+)
+def test_all_four_classes_converge_on_sim2(k, control, fixed):
+    ctrl = trajrep.LegendreControl(12) if control == "legendre" else None
+    sim = trajrep.paper.simulation(k, 100, control=ctrl)
+    options = IMPLICIT
+    if fixed:  # a linearly implicit Euler step with a fixed Δθ: an LM step on the flow
+        options = dict(theta_solver=trajrep.RosenbrockW("euler"), dtheta=1.0 / sim.gamma)
+    sol = trajrep.solve(sim.problem, sim.solver(**options))
+    assert sol.status == trajrep.Status.CONVERGED, sol.message
+    assert float(sol.error_final.sum()) <= 1e-10 * float(sol.error_initial.sum())
+
+
+# --- A kinematic car with steering, written as a user would (benchmarks/flow.py) --------
+
+
+def test_car_lane_change_ends_with_a_precise_reason_and_exact_start_converges():
+    problem, exact = lane_change(100)
+    sol = trajrep.solve(problem, trajrep.ThetaFlow(gamma=4.0, **IMPLICIT))
+    # Either the target, or a named saturation rule on this ill-conditioned admissible task.
+    assert int(sol.status) in (trajrep.Status.CONVERGED, trajrep.Status.SATURATED), sol.message
+    assert float(sol.error_final[0]) <= 1e-5 * float(sol.error_initial[0])
+    # With a smaller singularity-robust damping it reaches the target.
+    fine = trajrep.solve(problem, trajrep.ThetaFlow(gamma=4.0, damping=1e-10, **IMPLICIT))
+    assert fine.status == trajrep.Status.CONVERGED, fine.message
+    # A start at the exact solution (of the discrete problem) ends converged at once, with
+    # the linearly implicit and with the paper's explicit θ integrator.
+    for solver in (
+        trajrep.ThetaFlow(gamma=4.0, **IMPLICIT),
+        trajrep.ThetaFlow(4.0, diffrax.Tsit5()),
+    ):
+        at_exact = trajrep.solve(problem, solver, u0=exact)
+        assert at_exact.status == trajrep.Status.CONVERGED, at_exact.message
+        assert int(at_exact.num_steps) == 0
+
+
+def test_car_figure_eight_from_a_straight_line_names_why_it_stopped():
+    problem = figure_eight(100)
+    sol = trajrep.solve(problem, trajrep.ThetaFlow(gamma=4.0, **IMPLICIT))
+    assert int(sol.status) in (
+        trajrep.Status.CONVERGED, trajrep.Status.SATURATED, trajrep.Status.UNRESOLVED,
+    ), sol.message  # fmt: skip
+    assert float(sol.error_final[0]) < 0.05 * float(sol.error_initial[0])
+    assert len(sol.message) > 20
+
+
+def test_fixed_step_without_dtheta_is_refused():
+    with pytest.raises(ValueError, match="RosenbrockW\\('euler'\\) has no error estimate"):
+        trajrep.ThetaFlow(theta_solver=trajrep.RosenbrockW("euler"))
+    with pytest.raises(ValueError, match="method must be one of"):
+        trajrep.RosenbrockW("ros3")
