@@ -5,6 +5,7 @@ import subprocess
 import sys
 import textwrap
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -19,12 +20,15 @@ from trajrep._batch import best_index, solve_batch, take  # noqa: E402
 from trajrep._multistart import control_rms, fourier_perturbations, multistart  # noqa: E402
 
 N = 100
+EXPLICIT = diffrax.Tsit5()
 
 
 @pytest.fixture(scope="module")
 def sim3():
     sim = trajrep.paper.simulation(3, num_steps=N)
-    return sim.problem, sim.solver()
+    # The paper's explicit θ integrator: these tests are about batching, and compare with
+    # separate solves to 1e-6; the linearly implicit one is batched in test_stiff_flow.py.
+    return sim.problem, sim.solver(theta_solver=EXPLICIT)
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +84,7 @@ def _blowup_problem():
 
 def test_one_member_diverging_spares_the_others():
     problem = _blowup_problem()
-    solver = trajrep.ThetaFlow(gamma=2.0)
+    solver = trajrep.ThetaFlow(gamma=2.0, theta_solver=EXPLICIT)
     ones = jnp.ones_like(problem.u0)
     u0 = jnp.array([0.1, 3.0, -0.2, 0.3])[:, None, None] * ones
     sols = solve_batch(problem, solver, u0=u0)
@@ -182,12 +186,13 @@ _SHARDED_SCRIPT = textwrap.dedent(
     import sys
     import jax, jax.numpy as jnp, numpy as np
     jax.config.update("jax_enable_x64", True)
+    import diffrax
     import trajrep
     from trajrep._sharding import solve_sharded
     assert jax.device_count() == 2, jax.devices()
     ref = np.load(sys.argv[1])
     sim = trajrep.paper.simulation(3, num_steps=int(ref["N"]))
-    problem, solver = sim.problem, sim.solver()
+    problem, solver = sim.problem, sim.solver(theta_solver=diffrax.Tsit5())
     u0 = jnp.asarray(ref["u0"])
     sharded = solve_sharded(problem, solver, u0)
     assert len(sharded.status.sharding.device_set) == 2, sharded.status.sharding

@@ -1,5 +1,6 @@
 """The accuracy certificate flags grid-exploiting controls and passes smooth ones."""
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,8 +25,10 @@ def test_zigzag_control_is_flagged():
 
 
 def test_smooth_flow_solution_is_certified():
+    # The explicit flow's end is smooth and well inside the grid's resolution; the linearly
+    # implicit flow runs to the resolution limit (its 1 % bound: tests/test_stiff_flow.py).
     sim = trajrep.paper.simulation(3, 60)
-    sol = trajrep.solve(sim.problem, sim.solver())
+    sol = trajrep.solve(sim.problem, sim.solver(theta_solver=diffrax.Tsit5()))
     cert = jax.jit(lambda p: certify(sim.problem, p))(sol.control)
     assert bool(cert.ok)
     assert float(cert.relative_gap) < 1e-3

@@ -113,7 +113,7 @@ def test_all_four_classes_solve_sim2(klass):
 
 def test_vmap_over_initial_controls_equals_separate_solves():
     sim = trajrep.paper.simulation(3, 100)
-    solver = sim.solver()
+    solver = sim.solver(theta_solver=diffrax.Tsit5())
     scales = jnp.linspace(0.8, 1.2, 8)
     u0s = sim.problem.u0[None] * scales[:, None, None]
     batched = jax.vmap(lambda u: trajrep.solve(sim.problem, solver, u0=u))(u0s)

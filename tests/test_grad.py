@@ -9,6 +9,7 @@ the same jitted function. The implicit gradient is also compared with
 the same stationary point), and run under ``jax.vmap``.
 """
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.flatten_util
@@ -201,14 +202,17 @@ FLOW_PARAMS = (
 )
 
 
-@pytest.fixture(scope="module", params=["fixed", "adaptive"])
+@pytest.fixture(scope="module", params=["fixed", "adaptive", "implicit-fixed"])
 def flow_case(request):
     # The paper's Simulation 1 (ρ = 0), the flow map at θ = 0.5, no stop rules.
     problem = trajrep.paper.simulation(1, num_steps=N).problem
-    if request.param == "fixed":
-        options = dict(dtheta=0.05, max_steps=16)  # Tsit5, fixed Δθ: a smooth map of φ
-    else:
-        options = dict(max_steps=64)  # adaptive Tsit5 (the default controller)
+    tsit5 = diffrax.Tsit5()
+    if request.param == "fixed":  # Tsit5, fixed Δθ: a smooth map of φ
+        options = dict(theta_solver=tsit5, dtheta=0.05, max_steps=16)
+    elif request.param == "adaptive":  # adaptive Tsit5 (its PID controller)
+        options = dict(theta_solver=tsit5, max_steps=64)
+    else:  # the linearly implicit default, ROS34PW2 at a fixed Δθ
+        options = dict(dtheta=0.05, max_steps=16)
 
     def final_tracking(params):
         l1, q0, length, gamma = params
@@ -231,4 +235,4 @@ def test_flow_gradient_matches_finite_differences(flow_case):
     fd = _central_differences(lambda p: value_and_grad(p)[0][0], FLOW_PARAMS)
     # Fixed Δθ: the exact derivative of the discrete flow map (FD agrees to ~1e-9). Adaptive:
     # the step-size controller's own dependence on φ is not differentiated (~1e-6).
-    _assert_matches_fd(_flat(grad), fd, rtol=1e-7 if kind == "fixed" else FD_RTOL)
+    _assert_matches_fd(_flat(grad), fd, rtol=FD_RTOL if kind == "adaptive" else 1e-7)

@@ -80,7 +80,7 @@ def test_metadata(tmp_path, sim, solver, solution):
     s = meta["solver"]
     assert s["class"] == "ThetaFlow"
     assert s["gamma"] == 4.0 and s["max_steps"] == 64 and s["target_rtol"] == 1e-10
-    assert s["theta_solver"]["class"] == "Tsit5" and s["integrator"]["class"] == "RK4"
+    assert s["theta_solver"]["class"] == "RosenbrockW" and s["integrator"]["class"] == "RK4"
     assert meta["user"] == {"run": 7}
     assert meta["dtypes"]["status"] == "int32" and meta["dtypes"]["control"] == "float64"
     assert meta["shapes"]["controls"] == [N + 1, 2] and meta["shapes"]["status"] == []

@@ -143,3 +143,16 @@ def test_fixed_step_without_dtheta_is_refused():
         trajrep.ThetaFlow(theta_solver=trajrep.RosenbrockW("euler"))
     with pytest.raises(ValueError, match="method must be one of"):
         trajrep.RosenbrockW("ros3")
+
+
+def test_batched_linearly_implicit_flow_equals_separate_solves():
+    # Under vmap the kernels round differently (~1e-15); the adaptive θ-controller carries
+    # that further than an explicit one does, but not past 1e-4.
+    sim = trajrep.paper.simulation(3, 60)
+    solver = sim.solver(**IMPLICIT)
+    u0 = jnp.stack([sim.problem.u0, 1.1 * sim.problem.u0])
+    sols = trajrep.solve_batch(sim.problem, solver, u0=u0)
+    for i in range(2):
+        single = trajrep.solve(sim.problem, solver, u0=u0[i])
+        assert int(sols.status[i]) == int(single.status)
+        np.testing.assert_allclose(sols.error_final[i], single.error_final, rtol=1e-4)

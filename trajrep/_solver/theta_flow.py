@@ -86,19 +86,18 @@ def _stages(solver) -> int:
 class ThetaFlow(AbstractSolver):
     """The Jacobian pseudo-inverse θ-flow (13), the paper's algorithm.
 
-    The θ integrator is a diffrax solver over the flattened control: the paper's
-    explicit adaptive ``diffrax.Tsit5()`` (default, like MATLAB's ode45), which stops
-    where the flow turns stiff, or :class:`~trajrep.RosenbrockW` (ROS34PW2, adaptive),
-    linearly implicit, which runs the flow to its end (``trajrep solve`` and
-    ``trajrep reproduce`` use it). The paper's four computation classes (Sec. 4) are a
-    fixed ``dtheta`` (classes 1 and 2: ``RosenbrockW("euler")`` or the explicit
-    ``diffrax.Euler()``) or an adaptive solver (classes 3 and 4), each on a parametric
-    or non-parametric control (the problem's ``control``).
+    The θ integrator is a diffrax solver over the flattened control: by default
+    :class:`~trajrep.RosenbrockW` (ROS34PW2, adaptive), linearly implicit, which runs
+    the flow to its end; or the paper's explicit ``diffrax.Tsit5()`` (like MATLAB's
+    ode45), which stops where the flow turns stiff. The paper's four computation
+    classes (Sec. 4) are a fixed ``dtheta`` (classes 1 and 2: ``RosenbrockW("euler")``
+    or the explicit ``diffrax.Euler()``) or an adaptive solver (classes 3 and 4), each
+    on a parametric or non-parametric control (the problem's ``control``).
 
     Attributes:
         gamma: decay rate ``γ > 0`` of the error along θ, eq. (11).
-        theta_solver: the θ integrator: an explicit diffrax solver (default Tsit5) or
-            :class:`~trajrep.RosenbrockW`.
+        theta_solver: the θ integrator: :class:`~trajrep.RosenbrockW` (default) or an
+            explicit diffrax solver (the paper's: ``diffrax.Tsit5()``, ``diffrax.Euler()``).
         dtheta: fixed Δθ; ``None`` means adaptive (a ``PIDController``).
         rtol, atol: tolerances of the adaptive θ integrator; ``None``: ``3e-3`` on the
             output-space error of :class:`~trajrep.RosenbrockW` (relative to the
@@ -135,7 +134,7 @@ class ThetaFlow(AbstractSolver):
     """
 
     gamma: float | Array = 1.0
-    theta_solver: diffrax.AbstractSolver = diffrax.Tsit5()
+    theta_solver: diffrax.AbstractSolver = RosenbrockW()
     dtheta: float | None = None
     rtol: float | None = None
     atol: float | None = None
@@ -199,6 +198,21 @@ class ThetaFlow(AbstractSolver):
                 f"RK4(adjoint='structured'); got {self.integrator!r}. Use "
                 "theta_solver=diffrax.Tsit5() with this integrator."
             )
+
+    def _solve_options(self, save, stop, controller) -> dict:
+        """What both θ integrations pass to ``diffeqsolve``: the saved history (``save`` at
+        θ = 0 and after every accepted step, the state at the end), the stop event, the
+        step-size controller and the budget."""
+        saveat = diffrax.SaveAt(
+            subs=[diffrax.SubSaveAt(t0=True, steps=True, fn=save), diffrax.SubSaveAt(t1=True)]
+        )
+        return dict(
+            saveat=saveat,
+            stepsize_controller=controller,
+            event=diffrax.Event(stop) if self.stop_rules else None,
+            max_steps=self.max_steps,
+            throw=False,
+        )
 
     def target(self, problem: Problem, e0: Array) -> Array:
         """The converged threshold ``target_atol + target_rtol * e_T(0)``."""
@@ -292,16 +306,7 @@ class ThetaFlow(AbstractSolver):
             t1=theta_max,
             dt0=dt0,
             y0=p0.ravel(),
-            saveat=diffrax.SaveAt(
-                subs=[
-                    diffrax.SubSaveAt(t0=True, steps=True, fn=save),
-                    diffrax.SubSaveAt(t1=True),
-                ]
-            ),
-            stepsize_controller=controller,
-            event=diffrax.Event(stop) if self.stop_rules else None,
-            max_steps=self.max_steps,
-            throw=False,
+            **self._solve_options(save, stop, controller),
         )
         theta_hist, theta_end = sol.ts
         error_hist, x_end = sol.ys
@@ -449,16 +454,7 @@ class ThetaFlow(AbstractSolver):
             t1=jnp.where(done0, 0.0, theta_max),
             dt0=dt0,
             y0=y0,
-            saveat=diffrax.SaveAt(
-                subs=[
-                    diffrax.SubSaveAt(t0=True, steps=True, fn=save),
-                    diffrax.SubSaveAt(t1=True),
-                ]
-            ),
-            stepsize_controller=controller,
-            event=diffrax.Event(stop) if self.stop_rules else None,
-            max_steps=self.max_steps,
-            throw=False,
+            **self._solve_options(save, stop, controller),
         )
         theta_hist, theta_end = sol.ts
         error_hist, y_end = sol.ys
