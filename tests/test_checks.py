@@ -199,3 +199,53 @@ def test_explicit_flow_stop_says_step_floor():
     assert sol.reason == trajrep.StopReason.STEP_FLOOR
     assert "dtheta_min" in sol.message
     assert "stalled [step_floor]" in repr(sol)
+
+
+class Car(trajrep.ControlAffineSystem):
+    """Written as a user would: plain class attributes, an array parameter with a default."""
+
+    state_dim = 4
+    control_dim = 2
+    wheelbase: jax.Array = eqx.field(converter=jnp.asarray, default=0.5)
+
+    def drift(self, q):
+        return jnp.zeros(4)
+
+    def control_matrix(self, q):
+        return jnp.array(
+            [[jnp.cos(q[2]), 0.0], [jnp.sin(q[2]), 0.0], [jnp.tan(q[3]) / self.wheelbase, 0.0],
+             [0.0, 1.0]]
+        )  # fmt: skip
+
+    def output(self, q):
+        return q[:2]
+
+
+def test_a_system_with_plain_attributes_and_an_array_parameter_solves():
+    car = Car()
+    assert isinstance(car.wheelbase, jax.Array)  # a leaf: batchable and differentiable
+    problem = trajrep.Problem(
+        car, trajrep.ScalarTaskMap(lambda t: jnp.stack([t, 0.1 * t])), jnp.zeros(4),
+        lambda t: jnp.array([1.0, 0.0]), horizon=2.0, num_steps=N,
+    )  # fmt: skip
+    sol = trajrep.solve(problem, trajrep.GaussNewton(max_steps=5))
+    assert float(sol.error_final[0]) < float(sol.error_initial[0])
+    cert = trajrep.certify(problem, sol.control)
+    verdict = "ok" if bool(cert.ok) else "FAIL"  # a short, readable summary
+    assert repr(cert).startswith(f"Certificate({verdict}: e_T ") and "relative gap" in repr(cert)
+
+
+def test_a_system_without_state_dim_says_how_to_fix_it():
+    class NoDims(trajrep.ControlAffineSystem):
+        def drift(self, q):
+            return q
+
+        def control_matrix(self, q):
+            return jnp.ones((2, 1))
+
+        def output(self, q):
+            return q
+
+    with pytest.raises(TypeError, match=re.escape("NoDims must set state_dim (n), e.g.")):
+        trajrep.Problem(NoDims(), trajrep.ScalarTaskMap(lambda t: jnp.zeros(2)), jnp.zeros(2),
+                        jnp.zeros((N + 1, 1)), horizon=1.0, num_steps=N)  # fmt: skip

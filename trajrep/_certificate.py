@@ -38,6 +38,19 @@ class Certificate(eqx.Module):
     ok: Bool[Array, ""]
     tolerance: Float[Array, ""]
 
+    def __repr__(self) -> str:
+        try:
+            if jnp.ndim(self.ok) == 0:
+                verdict = "ok" if bool(self.ok) else "FAIL"
+                return (
+                    f"Certificate({verdict}: e_T {float(jnp.sum(self.error_solver)):.6g} on the "
+                    f"grid, {float(jnp.sum(self.error_certified)):.6g} re-integrated, relative "
+                    f"gap {float(self.relative_gap):.2g} (tolerance {float(self.tolerance):.2g}))"
+                )
+        except Exception:  # traced or abstract: equinox's field view
+            pass
+        return super().__repr__()
+
 
 def certify(
     problem: Problem,

@@ -181,7 +181,12 @@ def _check_parts(system, task, control) -> None:
             "system must be a trajrep.ControlAffineSystem (subclass it or use "
             f"trajrep.FunctionSystem); got {type(system).__name__}"
         )
-    for dim in ("state_dim", "control_dim"):
+    for dim, letter in (("state_dim", "n"), ("control_dim", "m")):
+        if not hasattr(system, dim):
+            raise TypeError(
+                f"{type(system).__name__} must set {dim} ({letter}), e.g. `{dim} = 3` in the "
+                "class body"
+            )
         d = getattr(system, dim)
         if not isinstance(d, numbers.Integral) or isinstance(d, bool) or d < 1:
             raise ValueError(f"{type(system).__name__}.{dim} must be an int >= 1; got {d!r}")

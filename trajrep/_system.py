@@ -15,14 +15,29 @@ class ControlAffineSystem(eqx.Module):
     """A control-affine system ``q' = f(q) + G(q) u``, ``y = k(q)`` (paper, eq. (1)).
 
     Subclasses write :meth:`drift`, :meth:`control_matrix` and :meth:`output`
-    once in ``jax.numpy`` and set ``state_dim`` (n) and ``control_dim`` (m).
-    The linearisation ``A, B, C`` of (4) is obtained by autodiff, never by hand.
-    Parameters of the system (masses, lengths) should be array-valued fields,
-    so that they can be batched with ``jax.vmap`` and differentiated.
-    """
+    once in ``jax.numpy`` and set ``state_dim`` (n) and ``control_dim`` (m) as
+    plain class attributes. The linearisation ``A, B, C`` of (4) is obtained by
+    autodiff, never by hand. Parameters of the system (masses, lengths) are best
+    array-valued fields, so that they can be batched with ``jax.vmap`` and
+    differentiated: ``eqx.field(converter=jnp.asarray, default=0.5)`` gives an
+    array from a Python default.
 
-    state_dim: eqx.AbstractVar[int]
-    control_dim: eqx.AbstractVar[int]
+    Example:
+        >>> class Car(trajrep.ControlAffineSystem):
+        ...     state_dim = 4  # x, y, heading, steering angle
+        ...     control_dim = 2  # speed, steering rate
+        ...     wheelbase: jax.Array = eqx.field(converter=jnp.asarray, default=0.5)
+        ...
+        ...     def drift(self, q):
+        ...         return jnp.zeros(4)
+        ...
+        ...     def control_matrix(self, q):
+        ...         return jnp.array([[jnp.cos(q[2]), 0.0], [jnp.sin(q[2]), 0.0],
+        ...                           [jnp.tan(q[3]) / self.wheelbase, 0.0], [0.0, 1.0]])
+        ...
+        ...     def output(self, q):
+        ...         return q[:2]
+    """
 
     @abc.abstractmethod
     def drift(self, q: Float[Array, " n"]) -> Float[Array, " n"]:
