@@ -83,6 +83,33 @@ def _stages(solver) -> int:
     return n - 1 if tableau.fsal else n
 
 
+def _flow_solution(problem, p, lin, lin0, sol, theta_end, reason, stages) -> Solution:
+    """The :class:`Solution` of a θ integration ``sol`` (its history first, its end last)
+    ending at ``p``, with ``lin`` / ``lin0`` the final and initial linearisations.
+
+    Evaluations count rollout + adjoint: ``stages`` per attempted step, plus the initial
+    and final linearisations.
+    """
+    theta_hist, _ = sol.ts
+    error_hist, _ = sol.ys
+    stats = sol.stats
+    return build_solution(
+        problem,
+        p,
+        lin.errors,
+        lin.states,
+        progress=theta_hist,
+        error_history=error_hist,
+        error_initial=lin0.errors,
+        progress_final=theta_end,
+        reason=reason,
+        num_steps=stats["num_accepted_steps"],
+        num_rejected=stats["num_rejected_steps"],
+        num_evaluations=stages * stats["num_steps"] + 2,
+        progress_label="theta",
+    )
+
+
 class ThetaFlow(AbstractSolver):
     """The Jacobian pseudo-inverse θ-flow (13), the paper's algorithm.
 
@@ -308,8 +335,8 @@ class ThetaFlow(AbstractSolver):
             y0=p0.ravel(),
             **self._solve_options(save, stop, controller),
         )
-        theta_hist, theta_end = sol.ts
-        error_hist, x_end = sol.ys
+        _, theta_end = sol.ts
+        _, x_end = sol.ys
         p = x_end[0].reshape(shape)
         lin, e, rate, saturated, bad = verdict(theta_end[0], p)
         # At dt_min: stiff (the smallest step is fine) or blowing up (it is not)?
@@ -345,24 +372,8 @@ class ThetaFlow(AbstractSolver):
             ],
             default=StopReason.INTEGRATOR,
         ).astype(jnp.int32)
-        stats = sol.stats
-        accepted = stats["num_accepted_steps"]
-        rejected = stats["num_rejected_steps"]
-        evals = _stages(self.theta_solver) * stats["num_steps"] + 2
-        return build_solution(
-            problem,
-            p,
-            lin.errors,
-            lin.states,
-            progress=theta_hist,
-            error_history=error_hist,
-            error_initial=lin0.errors,
-            progress_final=theta_end[0],
-            reason=reason,
-            num_steps=accepted,
-            num_rejected=rejected,
-            num_evaluations=evals,
-            progress_label="theta",
+        return _flow_solution(
+            problem, p, lin, lin0, sol, theta_end[0], reason, _stages(self.theta_solver)
         )
 
     def _run_linearly_implicit(self, problem: Problem, p0: Array) -> Solution:
@@ -456,8 +467,8 @@ class ThetaFlow(AbstractSolver):
             y0=y0,
             **self._solve_options(save, stop, controller),
         )
-        theta_hist, theta_end = sol.ts
-        error_hist, y_end = sol.ys
+        _, theta_end = sol.ts
+        _, y_end = sol.ys
         theta_end = theta_end[0]
         y_last = jax.tree_util.tree_map(lambda a: a[0], y_end)
         p = y_last["p"].reshape(shape)
@@ -500,22 +511,4 @@ class ThetaFlow(AbstractSolver):
             ],
             default=StopReason.INTEGRATOR,
         ).astype(jnp.int32)
-        stats = sol.stats
-        # Rollout + adjoint evaluations: one per stage of every attempted step, plus the
-        # initial and final linearisations.
-        evals = solver.stages * stats["num_steps"] + 2
-        return build_solution(
-            problem,
-            p,
-            lin.errors,
-            lin.states,
-            progress=theta_hist,
-            error_history=error_hist,
-            error_initial=lin0.errors,
-            progress_final=theta_end,
-            reason=reason,
-            num_steps=stats["num_accepted_steps"],
-            num_rejected=stats["num_rejected_steps"],
-            num_evaluations=evals,
-            progress_label="theta",
-        )
+        return _flow_solution(problem, p, lin, lin0, sol, theta_end, reason, solver.stages)
