@@ -8,6 +8,7 @@ approach, in JAX. One entry point, :func:`solve`, returning a
 from importlib.metadata import PackageNotFoundError, version
 
 from . import paper as paper
+from . import planning as planning
 from . import systems as systems
 from ._app import setup_application as setup_application
 from ._batch import best_index as best_index
@@ -16,6 +17,10 @@ from ._batch import take as take
 from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._certificate import Certificate as Certificate
 from ._certificate import certify as certify
+from ._constraints import AbstractObstacle as AbstractObstacle
+from ._constraints import Box as Box
+from ._constraints import Circle as Circle
+from ._constraints import Constraints as Constraints
 from ._control import AbstractControl as AbstractControl
 from ._control import FourierControl as FourierControl
 from ._control import LegendreControl as LegendreControl
@@ -46,6 +51,7 @@ from ._solve import solve as solve
 from ._solver import AbstractIterativeSolver as AbstractIterativeSolver
 from ._solver import AbstractSolver as AbstractSolver
 from ._solver import GaussNewton as GaussNewton
+from ._solver import InteriorPoint as InteriorPoint
 from ._solver import LevenbergMarquardt as LevenbergMarquardt
 from ._solver import MultipleShooting as MultipleShooting
 from ._solver import OptaxMinimiser as OptaxMinimiser

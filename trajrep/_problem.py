@@ -18,6 +18,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import as_real_array, check_finite, check_number, is_concrete
+from ._constraints import Constraints
 from ._control import AbstractControl, SampledControl
 from ._grid import TimeGrid
 from ._system import ControlAffineSystem
@@ -44,6 +45,10 @@ class Problem(eqx.Module):
             representation ``control`` (a callable ``t -> u(t)`` is projected).
         grid: the time grid (horizon ``T`` and ``N`` intervals).
         control: the control representation (default: sampled on the grid).
+        constraints: bounds, obstacles, path inequalities and a goal pose
+            (:class:`~trajrep.Constraints`), or ``None`` (the paper's
+            unconstrained problem). Only solvers with ``supports_constraints``
+            accept a constrained problem.
 
     Raises:
         TypeError: a part of the wrong kind (not a system, not an int ``N``...).
@@ -56,6 +61,7 @@ class Problem(eqx.Module):
     u0: Float[Array, "P m"]
     grid: TimeGrid
     control: AbstractControl
+    constraints: Constraints | None
 
     def __init__(
         self,
@@ -66,6 +72,7 @@ class Problem(eqx.Module):
         horizon: float,
         num_steps: int = DEFAULT_NUM_STEPS,
         control: AbstractControl | None = None,
+        constraints: Constraints | None = None,
     ):
         control = SampledControl() if control is None else control
         _check_parts(system, task, control)
@@ -79,6 +86,7 @@ class Problem(eqx.Module):
         self.task = task
         self.grid = grid
         self.control = control
+        self.constraints = constraints
         self.q0 = _as_real_array("q0", q0)
         if callable(u0):
             m = system.control_dim
@@ -129,6 +137,15 @@ class Problem(eqx.Module):
                     _CHECKED_SHAPES.pop(next(iter(_CHECKED_SHAPES)))
                 _CHECKED_SHAPES[key] = r  # the output dimension
         _check_weights(self.task.weights, r, grid, dtype)
+        _check_channel_weights("control_penalty", self.task.control_penalty, m, "control_dim m")
+        _check_channel_weights("terminal_weights", self.task.terminal_weights, r, "output_dim r")
+        if self.constraints is not None:
+            if not isinstance(self.constraints, Constraints):
+                raise TypeError(
+                    "constraints must be trajrep.Constraints (or None); got "
+                    f"{type(self.constraints).__name__}"
+                )
+            self.constraints.check_problem(system, self.q0, self.u0, grid, dtype)
 
     @property
     def num_components(self) -> int:
@@ -259,6 +276,12 @@ def _check_weights_shape(w, r: int, dtype) -> None:
                 f"weights W(t) must return a scalar or shape ({r},); "
                 f"got {getattr(out, 'shape', out)}"
             )
+
+
+def _check_channel_weights(name: str, w, size: int, what: str) -> None:
+    shape = jnp.shape(w)
+    if shape not in ((), (size,)):
+        raise ValueError(f"{name} must be a scalar or have shape ({size},) ({what}); got {shape}")
 
 
 def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:

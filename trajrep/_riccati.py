@@ -98,38 +98,92 @@ def solve_lq(
     The model must be strictly convex in ``du`` (a positive penalty or damping
     makes it so); otherwise the result is not finite.
     """
+    dq, du, lam, _ = solve_lq_kkt(F, P, Q, d, D, c, H, O, g, e0, curvature)
+    return dq, du, lam
+
+
+def solve_lq_kkt(
+    F: Array,
+    P: Array,
+    Q: Array,
+    d: Array,
+    D: Array,
+    c: Array,
+    H: Array,
+    O: Array,
+    g: Array,
+    e0: Array,
+    curvature: Array | None = None,
+    gq: Array | None = None,
+    terminal: tuple[Array, Array] | None = None,
+) -> tuple[Array, Array, Array, Array]:
+    """:func:`solve_lq` with a state gradient and a terminal equality; ``(dq, du, lam, nu)``.
+
+    The model gains the linear term ``sum_k gq_k . dq_k`` (``gq`` ``(N+1, n)``: the
+    barrier and multiplier terms of an interior-point step) and, with
+    ``terminal = (E, h)`` (``E`` ``(ne, n)``, ``h`` ``(ne,)``), the constraint
+    ``E dq_N + h = 0`` (a goal pose). The terminal multiplier ``nu`` ``(ne,)``
+    becomes ``ne`` more homogeneous coordinates that every step carries
+    unchanged: the cost-to-go stays a quadratic form in ``(x_k, 1, nu)``, so the
+    backward sweep is the same recursion with a few more columns, and at
+    ``k = 0`` one small saddle-point system of size ``m + ne`` gives ``du_0``
+    and ``nu`` together (minimum over ``du_0``, maximum of the dual over ``nu``).
+    Still O(N); ``lam`` are the full multipliers of the linearised dynamics, and
+    ``nu`` is empty without ``terminal``.
+    """
     N, n, m = P.shape
     dtype = F.dtype
+    ne = 0 if terminal is None else terminal[0].shape[0]
     z = n + m
-    y = z + 1  # homogeneous coordinates (x, 1): affine terms become matrix entries
+    one = z  # index of the homogeneous coordinate
+    y = z + 1 + ne  # (x, 1, nu): affine terms and the terminal multiplier as coordinates
     w = y + m
     # Stage costs over (x, 1) with x = (dq, du): [[blockdiag(D^T D, H), (D^T c, g)], [., 0]].
     DtD = jnp.einsum("kri,krj->kij", D, D)
     Dtc = jnp.einsum("kri,kr->ki", D, c)
+    if gq is not None:
+        Dtc = Dtc + gq
     G = jnp.zeros((N + 1, w, w), dtype)
     G = G.at[:, :n, :n].set(DtD).at[:, n:z, n:z].set(H)
-    G = G.at[:, :n, z].set(Dtc).at[:, z, :n].set(Dtc).at[:, n:z, z].set(g).at[:, z, n:z].set(g)
+    G = G.at[:, :n, one].set(Dtc).at[:, one, :n].set(Dtc)
+    G = G.at[:, n:z, one].set(g).at[:, one, n:z].set(g)
     # ... and the coupling du_k^T O_k v_k with the input v_k = du_{k+1}.
     G = G.at[:N, n:z, y:].set(O).at[:N, y:, n:z].set(jnp.swapaxes(O, 1, 2))
     if curvature is not None:
         idx = jnp.concatenate([jnp.arange(z), jnp.arange(y, w)])
         G = G.at[:, idx[:, None], idx[None, :]].add(curvature)
-    # (x_k, 1, v_k) -> (x_{k+1}, 1): dq' = F dq + P du + d + Q v, du' = v.
+    if terminal is not None:
+        # nu . (E dq_N + h) in the last stage's cost.
+        E, h = terminal
+        nus = slice(one + 1, y)
+        G = G.at[N, nus, :n].set(E).at[N, :n, nus].set(E.T)
+        G = G.at[N, nus, one].set(h).at[N, one, nus].set(h)
+    # (x_k, 1, nu, v_k) -> (x_{k+1}, 1, nu): dq' = F dq + P du + d + Q v, du' = v.
     Z = jnp.zeros((N, y, w), dtype)
-    Z = Z.at[:, :n, :n].set(F).at[:, :n, n:z].set(P).at[:, :n, z].set(d).at[:, :n, y:].set(Q)
-    Z = Z.at[:, n:z, y:].set(jnp.eye(m, dtype=dtype)).at[:, z, z].set(1.0)
+    Z = Z.at[:, :n, :n].set(F).at[:, :n, n:z].set(P).at[:, :n, one].set(d).at[:, :n, y:].set(Q)
+    Z = Z.at[:, n:z, y:].set(jnp.eye(m, dtype=dtype))
+    Z = Z.at[:, one:y, one:y].set(jnp.eye(1 + ne, dtype=dtype))
 
     def backward(Pn, x):
         Gk, Zk = x
-        # Hessian of the Q-function over (x, 1, v): two fused products per step.
+        # Hessian of the Q-function over (x, 1, nu, v): two fused products per step.
         Hq = Gk + _mm(Zk.T, _mm(Pn, Zk))
-        K = -spd_solve(Hq[y:, y:], Hq[y:, :y])  # v = K (x, 1)
+        K = -spd_solve(Hq[y:, y:], Hq[y:, :y])  # v = K (x, 1, nu)
         Pk = Hq[:y, :y] + _mm(Hq[:y, y:], K)
         return 0.5 * (Pk + Pk.T), (K, Pn)
 
     P0, (K, Pnext) = jax.lax.scan(backward, G[-1, :y, :y], (G[:-1], Z), reverse=True)
-    du0 = -spd_solve(P0[n:z, n:z], P0[n:z, z] + _mv(P0[n:z, :n], e0))
-    x0 = jnp.concatenate([e0, du0, jnp.ones((1,), dtype)])
+    if terminal is None:
+        du0 = -spd_solve(P0[n:z, n:z], P0[n:z, one] + _mv(P0[n:z, :n], e0))
+        nu = jnp.zeros((0,), dtype)
+    else:
+        # Stationarity of the stage-0 cost-to-go in (du_0, nu): a saddle point.
+        free = jnp.concatenate([jnp.arange(n, z), jnp.arange(one + 1, y)])
+        A = P0[free[:, None], free[None, :]]
+        b = P0[free, one] + _mv(P0[free, :n], e0)
+        sol = -jnp.linalg.solve(A, b)
+        du0, nu = sol[:m], sol[m:]
+    x0 = jnp.concatenate([e0, du0, jnp.ones((1,), dtype), nu])
 
     def forward(x, yk):
         Zk, Kk = yk
@@ -139,7 +193,7 @@ def solve_lq(
     _, xs = jax.lax.scan(forward, x0, (Z, K))
     lam = jnp.einsum("kiz,kz->ki", Pnext[:, :n], xs)
     xs = jnp.concatenate([x0[None], xs], axis=0)
-    return xs[:, :n], xs[:, n:z], lam
+    return xs[:, :n], xs[:, n:z], lam, nu
 
 
 def linear_response(F: Array, P: Array, Q: Array, du: Array) -> Array:

@@ -36,6 +36,10 @@ class Status(enum.IntEnum):
     UNRESOLVED = 6
     """The grid no longer resolves the control: the discrete error and a finer
     re-integration of the same control part by more than ``grid_tolerance``."""
+    INFEASIBLE = 7
+    """A constrained solve converged to a point that violates the constraints, where no
+    step lowers the violation any more (a local minimiser of the infeasibility): the
+    problem is infeasible, or locally so from this start."""
 
     @property
     def message(self) -> str:
@@ -56,6 +60,7 @@ _STATUS_MESSAGES = {
     Status.THETA_MAX: "reached theta_max",
     Status.STALLED: "stalled (no further progress possible)",
     Status.UNRESOLVED: "the grid no longer resolves the control",
+    Status.INFEASIBLE: "infeasible (locally: no step lowers the constraint violation)",
 }
 
 
@@ -77,6 +82,8 @@ class StopReason(enum.IntEnum):
     INTEGRATOR = 12
     STEP_RATE = 13
     GRID = 14
+    KKT = 15
+    INFEASIBLE = 16
 
     @property
     def status(self) -> Status:
@@ -130,6 +137,15 @@ _REASONS = {
         Status.UNRESOLVED,
         "the discrete error and a finer re-integration of the control parted by more than "
         "grid_tolerance (lower errors would exploit the grid)",
+    ),
+    StopReason.KKT: (
+        Status.CONVERGED,
+        "the KKT conditions (stationarity, feasibility, complementarity) hold to tol",
+    ),
+    StopReason.INFEASIBLE: (
+        Status.INFEASIBLE,
+        "the constraints stay violated: no step lowers the violation, or the elastic "
+        "goal's optimum misses the goal (a stationary point of the infeasibility)",
     ),
 }
 

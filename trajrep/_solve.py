@@ -34,6 +34,12 @@ def check_entry(problem: Problem, solver: AbstractSolver, *, batched_problem: bo
         member = eqx.combine(jax.tree.map(lambda x: x[0] if x.ndim else x, dynamic), static)
     once_per_object(Problem.check, member)
     once_per_object(recheck, solver)
+    if member.constraints is not None and not solver.supports_constraints:
+        raise TypeError(
+            f"{type(solver).__name__} does not impose constraints, and this problem has "
+            "constraints (problem.constraints); use a solver with supports_constraints, "
+            "e.g. trajrep.InteriorPoint()"
+        )
     solver.check(member)
 
 

@@ -9,6 +9,8 @@
 * ``rosenbrock.py``: its linearly implicit θ integrator (a diffrax solver).
 * ``gauss_newton.py``: Gauss-Newton and Levenberg-Marquardt (single shooting).
 * ``multiple_shooting.py``: lifted Gauss-Newton / SQP with a filter.
+* ``interior_point.py``: primal-dual interior point on the lifted problem with
+  constraints (bounds, obstacles, path inequalities, a goal pose).
 * ``optax_minimiser.py``: optax optimisers (L-BFGS, Adam) in the L2 geometry.
 """
 
@@ -17,6 +19,7 @@ from ._iterate import AbstractIterativeSolver as AbstractIterativeSolver
 from ._iterate import Report as Report
 from .gauss_newton import GaussNewton as GaussNewton
 from .gauss_newton import LevenbergMarquardt as LevenbergMarquardt
+from .interior_point import InteriorPoint as InteriorPoint
 from .multiple_shooting import MultipleShooting as MultipleShooting
 from .optax_minimiser import OptaxMinimiser as OptaxMinimiser
 from .rosenbrock import RosenbrockW as RosenbrockW

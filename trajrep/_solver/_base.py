@@ -20,6 +20,7 @@ objective (``integrator``), so the entry points need no ``isinstance`` tests.
 from __future__ import annotations
 
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 from jaxtyping import Array
@@ -43,6 +44,10 @@ class AbstractSolver(eqx.Module):
     (It is not declared here as an abstract field, so that each solver keeps
     its own field order for positional arguments, e.g. ``ThetaFlow(4.0)``.)
     """
+
+    supports_constraints: ClassVar[bool] = False
+    """Whether the method imposes a problem's :class:`~trajrep.Constraints` (the entry
+    points refuse a constrained problem otherwise, instead of ignoring its constraints)."""
 
     @abc.abstractmethod
     def run(self, problem: Problem, p0: Array) -> Solution:

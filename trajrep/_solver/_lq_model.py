@@ -5,10 +5,11 @@ and ``W = diag(w_1..w_r)``,
 
     e_T(p) = 1/2 ||R(p)||^2 + P(p),   R_k(p) = sqrt(w_k W(t_k)) (y(t_k) - y_d(t_k)),
 
-where ``y(t_k)`` comes from the RK4 rollout of (1) under the control ``p``
-(the instantaneous map (2), sampled) and ``P`` is the task map's quadratic
-control penalty. Linearised at a control (and, for multiple shooting, at
-shooting states) it is the time-varying LQ problem that
+(the terminal cost ``1/2 W_f |y(T) - y_d(T)|^2``, when the task map has one,
+adds ``W_f`` to the last node's weight), where ``y(t_k)`` comes from the RK4
+rollout of (1) under the control ``p`` (the instantaneous map (2), sampled)
+and ``P`` is the task map's quadratic control penalty. Linearised at a
+control (and, for multiple shooting, at shooting states) it is the time-varying LQ problem that
 :func:`trajrep._riccati.solve_lq` solves in O(N). The per-step linearisation
 comes from the integrator and the control (:meth:`~trajrep.RK4.sample_jacobians`):
 this module only adds the residuals and the penalty.
@@ -19,8 +20,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
+from .._checks import is_concrete
 from .._integrate import RK4, AbstractIntegrator, stage_gradients
 from .._linalg import vdot
 from .._problem import Problem
@@ -32,7 +35,11 @@ def residual_weights(problem: Problem, states: Array) -> tuple[Array, Array]:
     task, grid = problem.task, problem.grid
     ys = jax.vmap(problem.system.output)(states)
     w = jax.vmap(lambda t: task.weight(t, ys.shape[-1]))(grid.ts)
-    sw = jnp.sqrt(grid.trapezoid_weights[:, None] * w)
+    w = grid.trapezoid_weights[:, None] * w
+    if not (is_concrete(task.terminal_weights) and not np.any(np.asarray(task.terminal_weights))):
+        # The terminal cost 1/2 W_f |r_N|^2 joins the last node's weight (both are diagonal).
+        w = w.at[-1].add(task.terminal_weight(ys.shape[-1]))
+    sw = jnp.sqrt(w)
     return sw, sw * jax.vmap(task.residual)(grid.ts, ys)
 
 
@@ -139,3 +146,36 @@ def damping_update(good, ratio, mu, factor, damping, scale):
     mu_good = jnp.where((damping == 0.0) & (ratio > 0.75), 0.0, mu * shrink)
     mu_bad = jnp.where(mu > 0, mu * factor, 1e-3 * scale)
     return jnp.where(good, mu_good, mu_bad), jnp.where(good, 2.0, 2.0 * factor)
+
+
+def lagrangian_curvature(
+    problem: Problem, integrator: RK4, S: Array, U: Array, lam: Array, R: Array
+) -> Array:
+    """Second-order terms of the lifted Lagrangian, ``(N+1, n+2m, n+2m)``.
+
+    Over ``(s_k, u_k, u_{k+1})`` (the variables of a Riccati stage): the second
+    derivatives of the RK4 steps weighted by the multipliers ``lam`` ``(N, n)``
+    of the defects, plus those of the outputs weighted by the residuals ``R``
+    (what the Gauss-Newton model leaves out; the curvature argument of
+    :func:`trajrep._riccati.solve_lq`).
+    """
+    n, m = S.shape[1], U.shape[1]
+    step = integrator.step_function(problem)
+    control, grid = problem.control, problem.grid
+
+    def weighted_step(x, lk):
+        # lam_{k+1} . phi(s_k, a_k) over x = (s_k, u_k, u_{k+1}): the Hessian comes
+        # out in the variables of the Riccati recursion, (n + 2m)^2 entries per step.
+        s_, u0, u1 = x[:n], x[n : n + m], x[n + m :]
+        return vdot(lk, step(s_, control.interval_stages(u0, u1)))
+
+    X = jnp.concatenate([S[:-1], U[:-1], U[1:]], axis=1)
+    Hstep = jax.vmap(jax.hessian(weighted_step))(X, lam)
+    sw, _ = residual_weights(problem, S)
+
+    def weighted_residual(s, t, swk, rk):
+        return vdot(rk, swk * problem.task.residual(t, problem.system.output(s)))
+
+    Hout = jax.vmap(jax.hessian(weighted_residual))(S, grid.ts, sw, R)
+    Hstep = jnp.concatenate([Hstep, jnp.zeros_like(Hstep[:1])], axis=0)
+    return Hstep.at[:, :n, :n].add(Hout)

@@ -55,6 +55,7 @@ from .._solution import RUNNING, StopReason
 from ._iterate import AbstractIterativeSolver, Report
 from ._lq_model import (
     damping_update,
+    lagrangian_curvature,
     model_curvature,
     output_jacobians,
     penalty_blocks,
@@ -172,26 +173,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
 
     def _curvature(self, problem, S, U, lam, R):
         """Second-order terms of the Lagrangian, ``(N+1, n+2m, n+2m)``."""
-        n, m = S.shape[1], U.shape[1]
-        step = self.integrator.step_function(problem)
-        control, grid = problem.control, problem.grid
-
-        def weighted_step(x, lk):
-            # lam_{k+1} . phi(s_k, a_k) over x = (s_k, u_k, u_{k+1}): the Hessian comes
-            # out in the variables of the Riccati recursion, (n + 2m)^2 entries per step.
-            s_, u0, u1 = x[:n], x[n : n + m], x[n + m :]
-            return vdot(lk, step(s_, control.interval_stages(u0, u1)))
-
-        X = jnp.concatenate([S[:-1], U[:-1], U[1:]], axis=1)
-        Hstep = jax.vmap(jax.hessian(weighted_step))(X, lam)
-        sw, _ = residual_weights(problem, S)
-
-        def weighted_residual(s, t, swk, rk):
-            return vdot(rk, swk * problem.task.residual(t, problem.system.output(s)))
-
-        Hout = jax.vmap(jax.hessian(weighted_residual))(S, grid.ts, sw, R)
-        Hstep = jnp.concatenate([Hstep, jnp.zeros_like(Hstep[:1])], axis=0)
-        return Hstep.at[:, :n, :n].add(Hout)
+        return lagrangian_curvature(problem, self.integrator, S, U, lam, R)
 
     def init(self, problem, p0):
         dtype = p0.dtype

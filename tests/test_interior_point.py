@@ -1,0 +1,288 @@
+"""The interior-point solver against independent paths: dense KKT solves, least-squares
+multipliers at the solution, the NumPy reference objective, and an infeasible specification."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import trajrep
+from benchmarks import planning_problems as reference
+from trajrep._riccati import solve_lq_kkt
+from trajrep._solver.interior_point import elastic_goal
+
+jax.config.update("jax_enable_x64", True)
+
+N = 12  # small: every property here is independent of N
+
+
+# --- the Riccati recursion with a state gradient and a terminal equality ------------------
+
+
+def _random_lq(seed, N=6, n=3, m=2, r=2, ne=2):
+    rng = np.random.default_rng(seed)
+    # Symmetric and indefinite, small enough that the model stays convex in du.
+    C = 0.02 * rng.normal(size=(N + 1, n + 2 * m, n + 2 * m))
+    return dict(
+        F=np.eye(n) + 0.5 * rng.normal(size=(N, n, n)),
+        P=rng.normal(size=(N, n, m)),
+        Q=rng.normal(size=(N, n, m)),
+        d=rng.normal(size=(N, n)),
+        D=rng.normal(size=(N + 1, r, n)),
+        c=rng.normal(size=(N + 1, r)),
+        H=np.stack([2.0 * np.eye(m) + 0.1 * np.ones((m, m))] * (N + 1)),
+        O=0.3 * rng.normal(size=(N, m, m)),
+        g=rng.normal(size=(N + 1, m)),
+        e0=rng.normal(size=n),
+        curvature=C + np.swapaxes(C, 1, 2),
+        gq=rng.normal(size=(N + 1, n)),
+        terminal=(rng.normal(size=(ne, n)), rng.normal(size=ne)),
+    )
+
+
+def _dense_kkt(a):
+    """The LQ problem as one equality-constrained QP over (dq_0..dq_N, du_0..du_N), solved by
+    NumPy on its full KKT matrix; returns (dq, du, lam, nu) with the multipliers of
+    ``F dq_k + P du_k + Q du_{k+1} + d_k - dq_{k+1} = 0`` and ``E dq_N + h = 0``."""
+    N, n, m = a["P"].shape
+    nx, nu_ = (N + 1) * n, (N + 1) * m
+    iq = lambda k: slice(k * n, (k + 1) * n)  # noqa: E731
+    iu = lambda k: slice(nx + k * m, nx + (k + 1) * m)  # noqa: E731
+    Hs, g = np.zeros((nx + nu_, nx + nu_)), np.zeros(nx + nu_)
+    for k in range(N + 1):
+        Hs[iq(k), iq(k)] += a["D"][k].T @ a["D"][k]
+        g[iq(k)] += a["D"][k].T @ a["c"][k] + a["gq"][k]
+        Hs[iu(k), iu(k)] += a["H"][k]
+        g[iu(k)] += a["g"][k]
+        idx = np.r_[np.arange(k * n, (k + 1) * n), np.arange(nx + k * m, nx + (k + 1) * m)]
+        if k < N:
+            idx = np.r_[idx, np.arange(nx + (k + 1) * m, nx + (k + 2) * m)]
+        C = a["curvature"][k][: len(idx), : len(idx)]
+        Hs[np.ix_(idx, idx)] += C
+    for k in range(N):
+        Hs[iu(k), iu(k + 1)] += a["O"][k]
+        Hs[iu(k + 1), iu(k)] += a["O"][k].T
+    rows, rhs = [], []
+    e = np.zeros((n, nx + nu_))
+    e[:, iq(0)] = np.eye(n)
+    rows.append(e), rhs.append(a["e0"])
+    for k in range(N):
+        e = np.zeros((n, nx + nu_))
+        e[:, iq(k)], e[:, iu(k)], e[:, iu(k + 1)] = a["F"][k], a["P"][k], a["Q"][k]
+        e[:, iq(k + 1)] = -np.eye(n)
+        rows.append(e), rhs.append(-a["d"][k])
+    E, h = a["terminal"]
+    e = np.zeros((E.shape[0], nx + nu_))
+    e[:, iq(N)] = E
+    rows.append(e), rhs.append(-h)
+    A, b = np.concatenate(rows), np.concatenate(rhs)
+    K = np.block([[Hs, A.T], [A, np.zeros((A.shape[0], A.shape[0]))]])
+    sol = np.linalg.solve(K, np.r_[-g, b])
+    x, y = sol[: nx + nu_], sol[nx + nu_ :]
+    lam = y[n : n + N * n].reshape(N, n)
+    return x[:nx].reshape(N + 1, n), x[nx:].reshape(N + 1, m), lam, y[n + N * n :]
+
+
+def test_riccati_with_a_goal_and_a_state_gradient_equals_the_dense_kkt_solve():
+    a = _random_lq(0)
+    args = {k: jnp.asarray(v) for k, v in a.items() if k not in ("terminal", "gq", "curvature")}
+    dq, du, lam, nu = solve_lq_kkt(
+        **args,
+        curvature=jnp.asarray(a["curvature"]),
+        gq=jnp.asarray(a["gq"]),
+        terminal=tuple(jnp.asarray(t) for t in a["terminal"]),
+    )
+    dq_ref, du_ref, lam_ref, nu_ref = _dense_kkt(a)
+    E, h = a["terminal"]
+    np.testing.assert_allclose(E @ np.asarray(dq[-1]) + h, 0.0, atol=1e-10)
+    np.testing.assert_allclose(dq, dq_ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(du, du_ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lam, lam_ref, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(nu, nu_ref, rtol=1e-8, atol=1e-9)
+
+
+def test_elastic_goal_is_the_eliminated_l1_barrier_penalty():
+    mu, rho = 1e-3, 50.0
+    for h in (-1.3, -1e-4, 0.0, 2e-5, 0.7):
+        value, grad, curv = (float(x) for x in elastic_goal(jnp.asarray(h), mu, rho))
+        # Brute-force minimum over n of rho (p + n) - mu (log p + log n), p = n + h.
+        lo = max(0.0, -h)
+        ns = lo + np.geomspace(1e-12, 10.0, 200001)
+        brute = np.min(rho * (2 * ns + h) - mu * (np.log(ns + h) + np.log(ns)))
+        assert value == pytest.approx(brute, rel=1e-7, abs=1e-9)
+        eps = 1e-7
+        up, down = (float(elastic_goal(jnp.asarray(h + s), mu, rho)[0]) for s in (eps, -eps))
+        assert grad == pytest.approx((up - down) / (2 * eps), rel=1e-5, abs=1e-6)
+        gup, gdown = (float(elastic_goal(jnp.asarray(h + s), mu, rho)[1]) for s in (eps, -eps))
+        assert curv == pytest.approx((gup - gdown) / (2 * eps), rel=1e-4)
+        assert abs(grad) < rho
+
+
+# --- the primal-dual Newton direction ------------------------------------------------------
+
+
+def _small_point(problem, seed=1):
+    """A primal-dual point of the three-obstacle problem at N = 5: states off the rollout,
+    positive slacks and multipliers."""
+    solver = trajrep.InteriorPoint()
+    rng = np.random.default_rng(seed)
+    U = problem.u0 + 0.3 * jnp.asarray(rng.uniform(size=problem.u0.shape))
+    S = solver.integrator.rollout(problem, U)
+    S = S.at[1:].add(0.05 * jnp.asarray(rng.normal(size=S[1:].shape)))
+    c = solver.inequalities(problem, S, U)
+    sigma = jnp.asarray(rng.uniform(0.2, 1.0, size=c.shape))
+    z = jnp.asarray(rng.uniform(0.05, 0.3, size=c.shape))
+    lam = 0.1 * jnp.asarray(rng.normal(size=S[1:].shape))
+    nu = 0.1 * jnp.asarray(rng.normal(size=(3,)))
+    return solver, S, U, sigma, z, lam, nu
+
+
+@pytest.mark.parametrize("hard", [True, False], ids=["equality-goal", "elastic-goal"])
+def test_interior_point_direction_equals_a_dense_newton_step(hard):
+    problem = trajrep.planning.three_obstacles(5)
+    solver, S, U, sigma, z, lam, nu = _small_point(problem)
+    mu = 0.05
+    cons = problem.constraints
+    live = np.ones(sigma.shape, bool)
+    live[0] = cons.node_mask(sigma.shape[1])
+    nS, nU, nc = S[1:].size, U.size, int(live.sum())
+
+    def unpack(x):
+        i = 0
+        S_ = S.at[1:].set(x[:nS].reshape(S[1:].shape))
+        i += nS
+        U_ = x[i : i + nU].reshape(U.shape)
+        i += nU
+        sig_ = jnp.ones_like(sigma).at[live].set(x[i : i + nc])
+        i += nc
+        z_ = jnp.zeros_like(z).at[live].set(x[i : i + nc])
+        i += nc
+        lam_ = x[i : i + lam.size].reshape(lam.shape)
+        i += lam.size
+        return S_, U_, sig_, z_, lam_, x[i:]
+
+    def residual(x):
+        S_, U_, sig_, z_, lam_, nu_ = unpack(x)
+        h = solver.goal_residual(problem, S_)
+
+        def lagrangian(S2, U2):
+            value = solver.objective(problem, S2, U2) + jnp.vdot(
+                lam_, solver.defects(problem, S2, U2)
+            )
+            value = value + jnp.vdot(z_, solver.inequalities(problem, S2, U2))
+            h2 = solver.goal_residual(problem, S2)
+            if hard:
+                return value + jnp.vdot(nu_, h2)
+            return value + jnp.sum(elastic_goal(h2, mu, solver.goal_penalty)[0])
+
+        gS, gU = jax.grad(lagrangian, argnums=(0, 1))(S_, U_)
+        parts = [
+            gS[1:].ravel(),
+            gU.ravel(),
+            (sig_ * z_ - mu)[live],
+            (solver.inequalities(problem, S_, U_) + sig_)[live],
+            solver.defects(problem, S_, U_).ravel(),
+        ]
+        if hard:
+            parts.append(h)
+        return jnp.concatenate(parts)
+
+    x0 = jnp.concatenate(
+        [S[1:].ravel(), U.ravel(), sigma[live], z[live], lam.ravel()] + ([nu] if hard else [])
+    )
+    J = np.asarray(jax.jacfwd(residual)(x0))
+    dx = np.linalg.solve(J, -np.asarray(residual(x0)))
+    dS_ref, dU_ref, sig_ref, z_ref, lam_ref, nu_ref = unpack(x0 + dx)
+    d = solver.direction(problem, S, U, sigma, z, lam, nu, mu, 0.0, exact=True, hard=hard)
+    assert bool(d.exact)
+    np.testing.assert_allclose(d.dS, dS_ref - S, atol=1e-9)
+    np.testing.assert_allclose(d.dU, dU_ref - U, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(d.dsigma)[live], (sig_ref - sigma)[live], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(d.dz)[live], (z_ref - z)[live], atol=1e-9)
+    np.testing.assert_allclose(d.lam, lam_ref, atol=1e-9)
+    if hard:
+        np.testing.assert_allclose(d.nu, nu_ref, atol=1e-9)
+
+
+# --- solutions -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def obstacles():
+    problem = trajrep.planning.three_obstacles(N)
+    return problem, trajrep.solve(problem, trajrep.InteriorPoint())
+
+
+def test_solution_satisfies_the_kkt_conditions(obstacles):
+    """Multipliers found by least squares on the active set at the returned solution (not
+    the solver's own): stationarity, dual feasibility and complementarity to 1e-8."""
+    problem, sol = obstacles
+    assert sol.status == trajrep.Status.CONVERGED, sol.message
+    solver = trajrep.InteriorPoint()
+    S, U = sol.states, sol.control
+    c = np.asarray(solver.inequalities(problem, S, U))
+    live = np.ones(c.shape, bool)
+    live[0] = problem.constraints.node_mask(c.shape[1])
+    assert np.max(np.where(live, c, -np.inf)) <= 1e-8
+    assert np.max(np.abs(solver.defects(problem, S, U))) <= 1e-8  # the rollout's: exactly 0
+    assert np.max(np.abs(solver.goal_residual(problem, S))) <= 1e-8
+    active = live & (c > -1e-6)
+    assert active.sum() > 0  # the obstacles and the speed bound are active
+
+    def flat(x):
+        S_ = S.at[1:].set(x[: S[1:].size].reshape(S[1:].shape))
+        return S_, x[S[1:].size :].reshape(U.shape)
+
+    x0 = jnp.concatenate([S[1:].ravel(), U.ravel()])
+    grad_f = np.asarray(jax.grad(lambda x: solver.objective(problem, *flat(x)))(x0))
+    A = np.concatenate(
+        [
+            np.asarray(jax.jacfwd(lambda x: solver.defects(problem, *flat(x)).ravel())(x0)),
+            np.asarray(jax.jacfwd(lambda x: solver.goal_residual(problem, flat(x)[0]))(x0)),
+        ]
+    )
+    C = np.asarray(jax.jacfwd(lambda x: solver.inequalities(problem, *flat(x))[active])(x0))
+    M = np.concatenate([A, C]).T
+    y, *_ = np.linalg.lstsq(M, -grad_f, rcond=None)
+    z = y[A.shape[0] :]
+    assert np.max(np.abs(grad_f + M @ y)) <= 1e-8  # stationarity
+    assert np.min(z) >= -1e-8  # dual feasibility
+    assert np.max(np.abs(z * c[active])) <= 1e-8  # complementarity
+
+
+def test_bounds_hold_exactly_at_every_sample(obstacles):
+    problem, sol = obstacles
+    U = np.asarray(sol.controls)
+    lo, hi = np.asarray(problem.constraints.u_lower), np.asarray(problem.constraints.u_upper)
+    assert np.all(U >= lo) and np.all(U <= hi)
+    assert np.any(np.isclose(U, hi, atol=1e-6) | np.isclose(U, lo, atol=1e-6))  # active
+
+
+def test_objective_is_the_reference_formula(obstacles):
+    """trajrep's e_T (running cost, per-channel control weights, terminal cost) equals the
+    NumPy formula of benchmarks/planning_problems.py for the same control."""
+    problem, sol = obstacles
+    ref = reference.three_obstacles(N)
+    U = np.asarray(sol.controls)
+    X = reference.rollout(ref, U)
+    np.testing.assert_allclose(sol.states, X, atol=1e-12)
+    assert float(sol.error_final[0]) == pytest.approx(reference.objective(ref, X, U), rel=1e-12)
+    viol = reference.violations(ref, X, U)
+    assert max(viol.values()) <= 1e-8
+
+
+def test_an_unreachable_goal_ends_infeasible_never_as_a_result(obstacles):
+    problem, _ = obstacles
+    # |speed| <= 0.1 for 5 s: the goal 4.2 m away is out of reach.
+    slow = eqx.tree_at(
+        lambda p: (p.constraints.u_lower, p.constraints.u_upper),
+        problem,
+        (jnp.array([0.0, -3.0]), jnp.array([0.1, 3.0])),
+    )
+    sol = trajrep.solve(slow, trajrep.InteriorPoint())
+    assert sol.status == trajrep.Status.INFEASIBLE, sol.message
+    assert not trajrep.Status(int(sol.status)).successful
+    assert np.max(np.abs(np.asarray(sol.states[-1]) - np.array([3.0, 3.0, 0.0]))) > 1.0
+    with pytest.raises(Exception, match="infeasible"):
+        trajrep.solve(slow, trajrep.InteriorPoint(), throw=True)

@@ -1,0 +1,633 @@
+"""A primal-dual interior point for constrained problems, each step by the O(N) Riccati recursion.
+
+The multiple-shooting problem of :class:`~trajrep.MultipleShooting` (shooting
+states ``s_k`` at the nodes, the RK4 defects ``d_k = phi(s_k, a_k) - s_{k+1}``
+as equalities, the objective ``f = 1/2 sum_k |R_k(s_k)|^2 + P(u)``: the discrete
+K1 (6) with its control penalty and terminal cost), with the problem's
+:class:`~trajrep.Constraints`: the inequality rows ``c_k(s_k, u_k) <= 0`` at
+every node, made equalities ``c_k + sigma_k = 0`` by slacks ``sigma > 0``, and
+the goal ``h(s_N) = 0``.
+
+Each iteration is a Newton step on the perturbed KKT conditions of the barrier
+problem ``min f - mu sum log sigma`` (the primal-dual system of IPOPT, Wächter
+and Biegler 2006, Sec. 2):
+
+    grad f + A^T lam + C^T z = 0,   sigma z = mu,   c + sigma = 0,   d = 0, h = 0.
+
+Eliminating ``d sigma`` and ``d z`` stage by stage (``Sigma = z / sigma``)
+leaves an LQ problem in ``(ds, du)`` with the stage curvature
+``W_k + C_k^T Sigma_k C_k`` and the linear term ``C_k^T (mu / sigma_k +
+Sigma_k (c_k + sigma_k))``: exactly the model that
+:func:`trajrep._riccati.solve_lq_kkt` solves in O(N) (bounds and constraint
+curvature enter the stage blocks, as in HPIPM or FATROP), the goal as its
+terminal equality. ``W`` is the Hessian of the Lagrangian (RK4 steps weighted
+by the defects' multipliers, outputs by the residuals, constraints by ``z``),
+or its Gauss-Newton part when the exact stage blocks are not positive definite
+(the Riccati equivalent of IPOPT's inertia correction) or ``hessian`` says so.
+
+Globalisation as in IPOPT: the fraction-to-the-boundary rule keeps
+``sigma, z > 0``; a backtracking line search on a filter of the
+infeasibility ``theta`` and the barrier objective, with Armijo's test where the
+step is a descent step large against ``theta``; the monotone
+(Fiacco-McCormick) barrier update ``mu <- max(tol / 10, min(0.2 mu, mu^1.5))``
+once the barrier problem is solved to ``10 mu``. When no trial point passes,
+an LM damping on the controls grows (instead of IPOPT's restoration phase); if
+it grows past ``max_damping`` with the constraints still violated, the solve
+ends :attr:`~trajrep.Status.INFEASIBLE`. The control is then reported from a
+rollout, as for every iterative method.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Int
+
+from .._checks import (
+    check_choice,
+    check_fraction,
+    check_instance,
+    check_int,
+    check_nonnegative,
+    check_positive,
+)
+from .._constraints import Constraints
+from .._integrate import RK4
+from .._linalg import vdot
+from .._problem import Problem
+from .._riccati import solve_lq_kkt
+from .._solution import RUNNING, StopReason
+from ._iterate import AbstractIterativeSolver, Report
+from ._lq_model import (
+    lagrangian_curvature,
+    output_jacobians,
+    penalty_blocks,
+    residual_weights,
+)
+from .gauss_newton import check_scalar_task
+
+
+class Direction(eqx.Module):
+    """A primal-dual Newton direction and the multipliers it leads to.
+
+    Attributes:
+        dS, dU: the step of the shooting states and the control samples.
+        dsigma, dz: the step of the slacks and of the inequality multipliers.
+        lam, nu: the new multipliers of the defects and of the goal (full values).
+        exact: whether the exact Hessian of the Lagrangian was used.
+    """
+
+    dS: Array
+    dU: Array
+    dsigma: Array
+    dz: Array
+    lam: Array
+    nu: Array
+    exact: Bool[Array, ""]
+
+
+class KKT(eqx.Module):
+    """The KKT residuals at a primal-dual point (the infinity norms IPOPT's test uses).
+
+    Attributes:
+        stationarity: ``|grad_x L|`` over the states ``s_1..s_N`` and the controls.
+        feasibility: the largest of the defects, the goal residual and ``|c + sigma|``.
+        complementarity: ``|sigma z - mu|`` (for the ``mu`` it was evaluated at).
+        dual_scale: IPOPT's ``s_d >= 1``, large when the multipliers are.
+    """
+
+    stationarity: Array
+    feasibility: Array
+    complementarity: Array
+    dual_scale: Array
+
+    def error(self) -> Array:
+        return jnp.maximum(
+            jnp.maximum(self.stationarity / self.dual_scale, self.feasibility),
+            self.complementarity / self.dual_scale,
+        )
+
+
+class _IPState(eqx.Module):
+    S: Array  # shooting states (N + 1, n)
+    sigma: Array  # slacks (N + 1, nc)
+    z: Array  # inequality multipliers (N + 1, nc)
+    lam: Array  # defect multipliers (N, n)
+    nu: Array  # goal multipliers (ne,)
+    barrier: Array  # mu of the barrier problem
+    f: Array  # objective at (S, U)
+    damping: Array  # LM parameter on the controls (absolute)
+    scale: Array  # curvature scale of the damping
+    filter_theta: Array  # filter entries; +inf entries are inert
+    filter_phi: Array
+    error: Array  # the KKT error E_0 at the current point
+    infeasibility: Array  # theta at the current point
+    hard: Bool[Array, ""]  # the goal is an equality (else elastic)
+    iteration: Int[Array, ""]
+    reason: Int[Array, ""]
+
+
+class InteriorPoint(AbstractIterativeSolver[_IPState]):
+    """Primal-dual interior point on the lifted (multiple-shooting) problem with constraints.
+
+    Solves problems with :class:`~trajrep.Constraints` (and without: then it is
+    a multiple-shooting Newton method with a line search). Needs the scalar
+    task map K1 and a :class:`~trajrep.SampledControl`.
+
+    Attributes:
+        tol: converged when the scaled KKT error (stationarity, feasibility,
+            complementarity, as IPOPT's ``tol``) is below it.
+        max_steps: iteration budget (accepted plus rejected).
+        barrier_init: the initial barrier parameter ``mu_0``.
+        barrier_decrease: ``kappa_mu`` of the barrier update ``min(kappa_mu mu, mu^1.5)``.
+        boundary_fraction: ``tau`` of the fraction-to-the-boundary rule
+            ``sigma + alpha dsigma >= (1 - tau) sigma`` (and for ``z``). Fixed, not
+            IPOPT's ``max(tau_min, 1 - mu)``: slacks that shrink by ``1 - mu`` in one
+            step make ``z / sigma`` too large for the Riccati sweep's precision.
+        slack_push: slacks start at ``max(-c, slack_push max(1, |c|))``.
+        hessian: ``"exact"`` (default): the Hessian of the Lagrangian, falling
+            back to Gauss-Newton where its stage blocks are not positive
+            definite; ``"gauss-newton"``: without the second derivatives of the
+            steps, outputs and constraints (cheaper steps, linear convergence).
+        damping: initial LM parameter on the controls, relative to the Gauss-Newton
+            curvature scale at the start; divided by 3 after accepted steps,
+            multiplied by 10 (from at least ``1e-4`` of the scale) when the line
+            search fails.
+        max_damping: ends (stalled, or infeasible when the constraints are still
+            violated) when the relative damping exceeds it.
+        max_backtracks: line-search halvings before the step counts as rejected.
+        filter_margin: the filter's margins ``gamma`` and Armijo's fraction.
+        goal: how the goal ``h(s_N) = 0`` enters. ``"elastic"`` (default): as the
+            exact penalty ``goal_penalty * |h|_1``, each component split as
+            ``h = p - n`` with ``p, n > 0`` under the barrier and eliminated in
+            closed form (the formulation of IPOPT's restoration phase): a smooth
+            terminal cost, so that every linearised subproblem is feasible and a
+            damped step is a short one, from any start. The solution is the
+            constrained one where the goal multipliers are below the penalty
+            (then ``h -> 0`` with ``mu``); if it ends with the goal missed, the
+            status is infeasible. ``"equality"``: a hard terminal equality of
+            every Riccati solve (Newton's method on the goal, which needs a start
+            from which the linearised goal is reachable).
+        goal_penalty: the ``l1`` penalty weight of the elastic goal; must exceed the
+            goal multipliers' size at the solution.
+        goal_switch: the elastic goal becomes an equality once the goal residual's
+            largest component is below this (its curvature grows as ``1 / mu``, so
+            Newton's method on the equality finishes faster).
+        integrator: the RK4 integrator whose step defines the defects.
+    """
+
+    tol: float = 1e-9
+    max_steps: int = eqx.field(static=True, default=200)
+    barrier_init: float = 0.1
+    barrier_decrease: float = 0.2
+    boundary_fraction: float = 0.995
+    slack_push: float = 1e-2
+    hessian: Literal["exact", "gauss-newton"] = eqx.field(static=True, default="exact")
+    damping: float = 1e-8
+    max_damping: float = 1e10
+    max_backtracks: int = eqx.field(static=True, default=12)
+    filter_margin: float = 1e-5
+    goal: Literal["elastic", "equality"] = eqx.field(static=True, default="elastic")
+    goal_penalty: float = 1e3
+    goal_switch: float = 1e-3
+    integrator: RK4 = RK4()
+
+    supports_constraints: ClassVar[bool] = True
+
+    def __check_init__(self):
+        check_positive("tol", self.tol)
+        check_int("max_steps", self.max_steps)
+        check_positive("barrier_init", self.barrier_init)
+        check_fraction("barrier_decrease", self.barrier_decrease)
+        check_fraction("boundary_fraction", self.boundary_fraction)
+        check_positive("slack_push", self.slack_push)
+        check_choice("hessian", self.hessian, ("exact", "gauss-newton"))
+        check_nonnegative("damping", self.damping)
+        check_positive("max_damping", self.max_damping)
+        check_int("max_backtracks", self.max_backtracks)
+        check_fraction("filter_margin", self.filter_margin)
+        check_choice("goal", self.goal, ("elastic", "equality"))
+        check_positive("goal_penalty", self.goal_penalty)
+        check_nonnegative("goal_switch", self.goal_switch)
+        check_instance("integrator", self.integrator, RK4, "trajrep.RK4")
+
+    def check(self, problem: Problem) -> None:
+        check_scalar_task(self, problem)
+        if not hasattr(problem.control, "interval_jacobians"):
+            raise TypeError(
+                f"{type(self).__name__} needs a SampledControl (its states and constraints "
+                f"live on the sample grid); got {type(problem.control).__name__}"
+            )
+        if not self.integrator.has_structured_adjoint:
+            raise TypeError(
+                f"{type(self).__name__} needs RK4 with adjoint='auto' or 'structured'; "
+                f"got {self.integrator!r}"
+            )
+
+    # --- the problem's functions on the lifted variables ---------------------------------
+
+    @staticmethod
+    def _constraints(problem: Problem) -> Constraints:
+        if problem.constraints is not None:
+            return problem.constraints
+        system = problem.system
+        return Constraints(state_dim=system.state_dim, control_dim=system.control_dim)
+
+    def objective(self, problem: Problem, S: Array, U: Array) -> Array:
+        """``f = 1/2 sum |R_k(s_k)|^2 + P(u)``: the single-shooting objective where the
+        defects vanish."""
+        _, R = residual_weights(problem, S)
+        return 0.5 * vdot(R, R) + problem.task.penalty(U, problem.control, problem.grid)
+
+    def defects(self, problem: Problem, S: Array, U: Array) -> Array:
+        """``d_k = phi(s_k, a_k) - s_{k+1}``, ``(N, n)``."""
+        step = self.integrator.step_function(problem)
+        a = problem.control.stage_controls(U, problem.grid)
+        return jax.vmap(step)(S[:-1], a) - S[1:]
+
+    def inequalities(self, problem: Problem, S: Array, U: Array) -> Array:
+        """``c_k(s_k, u_k)``, ``(N + 1, nc)`` (``<= 0`` feasible)."""
+        return self._constraints(problem).values(S, U, problem.grid.ts)
+
+    def goal_residual(self, problem: Problem, S: Array) -> Array:
+        return self._constraints(problem).terminal(S[-1])
+
+    def lagrangian(self, problem, S, U, lam, nu, z) -> Array:
+        """``L = f + lam . d + nu . h + z . c``."""
+        return (
+            self.objective(problem, S, U)
+            + vdot(lam, self.defects(problem, S, U))
+            + vdot(nu, self.goal_residual(problem, S))
+            + vdot(z, self.inequalities(problem, S, U))
+        )
+
+    def kkt(self, problem, S, U, sigma, z, lam, nu, barrier=0.0, goal=True) -> KKT:
+        """The KKT residuals of the barrier problem with parameter ``barrier`` (0: the
+        original problem's); ``goal=False`` leaves the goal residual out of the
+        feasibility (the elastic goal's own problem)."""
+        gS, gU = jax.grad(self.lagrangian, argnums=(1, 2))(problem, S, U, lam, nu, z)
+        stat = jnp.maximum(jnp.max(jnp.abs(gS[1:])), jnp.max(jnp.abs(gU)))
+        feas = jnp.max(jnp.abs(self.defects(problem, S, U)))
+        goal_miss = _max_abs(self.goal_residual(problem, S))
+        feas = jnp.maximum(feas, jnp.where(goal, goal_miss, 0.0))
+        feas = jnp.maximum(feas, _max_abs(self.inequalities(problem, S, U) + sigma))
+        comp = _max_abs(sigma * z - barrier)
+        # IPOPT's s_d: large multipliers make an absolute stationarity test too strict.
+        count = lam.size + nu.size + z.size
+        s_max = 100.0
+        total = jnp.sum(jnp.abs(lam)) + jnp.sum(jnp.abs(nu)) + jnp.sum(jnp.abs(z))
+        s_d = jnp.maximum(s_max, total / max(count, 1)) / s_max
+        return KKT(stat, feas, comp, s_d)
+
+    def _infeasibility(self, d, h, r, hard):
+        """The filter's ``theta``: the l1 norm of the equalities (the elastic goal is in
+        the barrier objective instead, while ``hard`` is false)."""
+        theta = jnp.sum(jnp.abs(d)) + jnp.sum(jnp.abs(r))
+        return theta + jnp.where(hard, jnp.sum(jnp.abs(h)), 0.0)
+
+    # --- the Newton direction ------------------------------------------------------------
+
+    def direction(
+        self, problem: Problem, S: Array, U: Array, sigma, z, lam, nu, barrier, damping,
+        exact: bool | Array = True, hard: bool | Array = True,
+    ) -> Direction:  # fmt: skip
+        """The primal-dual Newton direction at ``(S, U, sigma, z, lam, nu)`` for the barrier
+        parameter ``barrier``, with the LM ``damping`` on the controls, by one Riccati solve.
+        ``exact``: try the exact Hessian of the Lagrangian first; ``hard``: the goal as an
+        equality of the Riccati solve (else elastic)."""
+        dtype = U.dtype
+        n, m = S.shape[1], U.shape[1]
+        cons = self._constraints(problem)
+        grid = problem.grid
+        mass = problem.control.mass_diagonal(grid)
+        Fq, P, Q = self.integrator.sample_jacobians(problem, S, U)
+        sw, R = residual_weights(problem, S)
+        D = output_jacobians(problem, S, sw)
+        H, O = penalty_blocks(problem, U)
+        g_pen = jax.grad(problem.task.penalty)(U, problem.control, grid)
+        d = self.defects(problem, S, U)
+        c = cons.values(S, U, grid.ts)
+        Cq, Cu = jax.vmap(jax.jacfwd(cons.node_values, argnums=(0, 1)))(S, U, grid.ts)
+        mask = jnp.asarray(cons.node_mask(c.shape[1]), dtype)
+        Cq = Cq.at[0].multiply(mask[:, None])
+        Cu = Cu.at[0].multiply(mask[:, None])
+        r = c + sigma
+        Sig = z / sigma
+        b = barrier / sigma + Sig * r  # the condensed linear term's multiplier
+        Cx = jnp.concatenate([Cq, Cu], axis=2)  # (N+1, nc, n+m)
+        barrier_curv = jnp.einsum("kci,kc,kcj->kij", Cx, Sig, Cx)
+        gq = jnp.einsum("kci,kc->ki", Cq, b)
+        gu = g_pen + jnp.einsum("kci,kc->ki", Cu, b)
+        Hd = H + (damping * mass)[:, None, None] * jnp.eye(m, dtype=dtype)
+        e0 = jnp.zeros_like(S[0])
+        ne = len(cons.goal_indices)
+        zeros_curv = jnp.zeros((S.shape[0], n + 2 * m, n + 2 * m), dtype)
+        base_curv = zeros_curv.at[:, : n + m, : n + m].add(barrier_curv)
+
+        def solve(curv):
+            def riccati(gq_, curv_, terminal):
+                out = solve_lq_kkt(
+                    Fq, P, Q, d, D, R, Hd, O, gu, e0, curv_, gq=gq_, terminal=terminal
+                )
+                return out
+
+            if not ne:
+                dS, dU, lam_new, nu_new = riccati(gq, curv, None)
+            else:
+                E = jnp.eye(n, dtype=dtype)[np.asarray(cons.goal_indices)]
+                h = cons.terminal(S[-1])
+
+                def equality():
+                    return riccati(gq, curv, (E, h))
+
+                def elastic():
+                    # A smooth terminal cost of the last shooting state.
+                    _, nu_h, curv_h = elastic_goal(h, barrier, self.goal_penalty)
+                    curv_e = curv.at[-1, :n, :n].add(E.T @ (curv_h[:, None] * E))
+                    dS, dU, lam_new, _ = riccati(gq.at[-1].add(E.T @ nu_h), curv_e, None)
+                    return dS, dU, lam_new, nu_h + curv_h * (E @ dS[-1])
+
+                dS, dU, lam_new, nu_new = jax.lax.cond(jnp.asarray(hard), equality, elastic)
+            ok = jnp.all(jnp.isfinite(dU)) & jnp.all(jnp.isfinite(dS))
+            return dS, dU, lam_new, nu_new, ok
+
+        def gauss_newton():
+            return solve(base_curv)
+
+        if self.hessian == "exact":
+
+            def exact_step():
+                curv = base_curv + lagrangian_curvature(problem, self.integrator, S, U, lam, R)
+                Hc = jax.vmap(
+                    jax.hessian(lambda q, u, t, zk: vdot(zk, cons.node_values(q, u, t)), (0, 1))
+                )(S, U, grid.ts, z.at[0].multiply(mask))
+                Hqq, Hqu = Hc[0]
+                _, Huu = Hc[1]
+                block = jnp.concatenate(
+                    [jnp.concatenate([Hqq, Hqu], 2), jnp.concatenate([Hqu.swapaxes(1, 2), Huu], 2)],
+                    1,
+                )
+                curv = curv.at[:, : n + m, : n + m].add(block)
+                out = solve(curv)
+                return jax.lax.cond(out[-1], lambda: out, gauss_newton), out[-1]
+
+            (dS, dU, lam_new, nu_new, ok), used_exact = jax.lax.cond(
+                jnp.asarray(exact), exact_step, lambda: (gauss_newton(), jnp.asarray(False))
+            )
+        else:
+            dS, dU, lam_new, nu_new, ok = gauss_newton()
+            used_exact = jnp.asarray(False)
+        Cdx = jnp.einsum("kci,ki->kc", Cq, dS) + jnp.einsum("kci,ki->kc", Cu, dU)
+        dsigma = -r - Cdx
+        dz = barrier / sigma - z + Sig * r + Sig * Cdx
+        # Rows that do not exist (node 0's state rows): sigma = 1, z = mu stay put there.
+        live = jnp.ones_like(c).at[0].set(mask)
+        return Direction(dS, dU, dsigma * live, dz * live, lam_new, nu_new, used_exact)
+
+    # --- the protocol --------------------------------------------------------------------
+
+    def _slacks(self, c, mask):
+        push = self.slack_push * jnp.maximum(1.0, jnp.abs(c))
+        sigma = jnp.maximum(-c, push)
+        return sigma.at[0].set(jnp.where(mask, sigma[0], 1.0))
+
+    def init(self, problem, p0):
+        dtype = p0.dtype
+        cons = self._constraints(problem)
+        S0 = self.integrator.rollout(problem, p0)
+        f0 = self.objective(problem, S0, p0)
+        c0 = cons.values(S0, p0, problem.grid.ts)
+        mask = jnp.asarray(cons.node_mask(c0.shape[1]))
+        sigma0 = self._slacks(c0, mask)
+        mu0 = jnp.asarray(self.barrier_init, dtype)
+        z0 = mu0 / sigma0
+        lam0 = jnp.zeros_like(S0[1:])
+        nu0 = jnp.zeros((len(cons.goal_indices),), dtype)
+        # Damping scale: the Gauss-Newton curvature of the objective per unit control.
+        D = output_jacobians(problem, S0, residual_weights(problem, S0)[0])
+        H, _ = penalty_blocks(problem, p0)
+        mass = problem.control.mass_diagonal(problem.grid)
+        scale = (jnp.sum(D**2) + jnp.sum(jnp.abs(H))) / jnp.sum(mass) / p0.shape[1]
+        scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
+        h0 = self.goal_residual(problem, S0)
+        hard0 = jnp.asarray(self.goal == "equality") | (_max_abs(h0) <= self.goal_switch)
+        theta0 = self._infeasibility(self.defects(problem, S0, p0), h0, c0 + sigma0, hard0)
+        size = self.max_steps + 1
+        theta_max = 1e4 * jnp.maximum(1.0, theta0)
+        error0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0).error()
+        state = _IPState(
+            S=S0,
+            sigma=sigma0,
+            z=z0,
+            lam=lam0,
+            nu=nu0,
+            barrier=mu0,
+            f=f0,
+            damping=jnp.asarray(self.damping, dtype) * scale,
+            scale=scale,
+            filter_theta=jnp.full((size,), jnp.inf, dtype).at[0].set(theta_max),
+            filter_phi=jnp.full((size,), jnp.inf, dtype).at[0].set(-jnp.inf),
+            error=error0,
+            infeasibility=theta0,
+            hard=hard0,
+            iteration=jnp.asarray(0, jnp.int32),
+            reason=jnp.asarray(RUNNING, jnp.int32),
+        )
+        return state, Report(f0, True, 2)
+
+    def step(self, problem, U, state):
+        dtype = U.dtype
+        cons = self._constraints(problem)
+        S, sigma, z, mu = state.S, state.sigma, state.z, state.barrier
+        k = state.iteration
+        mask = jnp.asarray(cons.node_mask(sigma.shape[1]))
+        live = jnp.ones_like(sigma, dtype=bool).at[0].set(mask)
+        dirn = self.direction(
+            problem, S, U, sigma, z, state.lam, state.nu, mu, state.damping, k > 0, state.hard
+        )
+        finite = jnp.all(jnp.isfinite(dirn.dU)) & jnp.all(jnp.isfinite(dirn.dz))
+        # Fraction to the boundary: sigma and z stay positive.
+        tau = self.boundary_fraction
+        alpha_p = _max_step(sigma, dirn.dsigma, tau, live)
+        alpha_z = _max_step(z, dirn.dz, tau, live)
+
+        hard = state.hard
+
+        def elastic_term(S_):
+            h_ = self.goal_residual(problem, S_)
+            return jnp.where(hard, 0.0, jnp.sum(elastic_goal(h_, mu, self.goal_penalty)[0]))
+
+        def barrier_objective(f_, sig, S_):
+            return f_ - mu * jnp.sum(jnp.where(live, jnp.log(sig), 0.0)) + elastic_term(S_)
+
+        f, phi = state.f, barrier_objective(state.f, sigma, S)
+        theta = state.infeasibility
+        gS, gU = jax.grad(self.objective, argnums=(1, 2))(problem, S, U)
+        gS = gS + jax.grad(elastic_term)(S)
+        slope = vdot(gS, dirn.dS) + vdot(gU, dirn.dU)
+        slope = slope - mu * jnp.sum(jnp.where(live, dirn.dsigma / sigma, 0.0))
+        gam = self.filter_margin
+        filt_t, filt_p = state.filter_theta, state.filter_phi
+
+        def trial(alpha):
+            S_t = S + alpha * dirn.dS
+            U_t = U + alpha * dirn.dU
+            sig_t = jnp.where(live, sigma + alpha * dirn.dsigma, 1.0)
+            f_t = self.objective(problem, S_t, U_t)
+            d_t = self.defects(problem, S_t, U_t)
+            h_t = self.goal_residual(problem, S_t)
+            c_t = self.inequalities(problem, S_t, U_t)
+            theta_t = self._infeasibility(d_t, h_t, jnp.where(live, c_t + sig_t, 0.0), hard)
+            phi_t = barrier_objective(f_t, sig_t, S_t)
+            ok_finite = jnp.isfinite(phi_t) & jnp.isfinite(theta_t)
+            in_filter = jnp.all((theta_t <= (1 - gam) * filt_t) | (phi_t <= filt_p - gam * filt_t))
+            # f-type (switching condition): a descent step large against theta.
+            f_type = (slope < 0) & (alpha * (-slope) ** 2.3 > theta**1.1)
+            armijo = phi_t <= phi + 1e-4 * alpha * slope
+            vs_current = (theta_t <= (1 - gam) * theta) | (phi_t <= phi - gam * theta)
+            ok = ok_finite & in_filter & jnp.where(f_type, armijo, vs_current)
+            return ok, f_type, (S_t, U_t, sig_t, f_t, theta_t)
+
+        def search_cond(carry):
+            j, ok = carry[0], carry[1]
+            return (~ok) & (j < self.max_backtracks)
+
+        def search_body(carry):
+            j = carry[0]
+            alpha = alpha_p * 0.5**j
+            ok, f_type, _ = trial(alpha)
+            return j + 1, ok, f_type, alpha
+
+        j, good, f_type, alpha = jax.lax.while_loop(
+            search_cond,
+            search_body,
+            (jnp.asarray(0), jnp.asarray(False), jnp.asarray(False), alpha_p),
+        )
+        good = good & finite
+        _, _, (S_t, U_t, sig_t, f_t, theta_t) = trial(alpha)
+        az = jnp.minimum(alpha_z, 1.0)
+        z_t = jnp.where(live, z + az * dirn.dz, mu)
+        # IPOPT's safeguard: z stays within a factor kappa_sigma = 1e10 of mu / sigma.
+        z_t = jnp.clip(z_t, mu / (1e10 * sig_t), 1e10 * mu / sig_t)
+        lam_t = state.lam + alpha * (dirn.lam - state.lam)
+        nu_t = state.nu + alpha * (dirn.nu - state.nu)
+        grow = good & ~f_type
+        filt_t = jnp.where(grow, filt_t.at[k + 1].set((1 - gam) * theta), filt_t)
+        filt_p = jnp.where(grow, filt_p.at[k + 1].set(phi - gam * theta), filt_p)
+
+        S_n = jnp.where(good, S_t, S)
+        U_n = jnp.where(good, U_t, U)
+        sig_n = jnp.where(good, sig_t, sigma)
+        z_n = jnp.where(good, z_t, z)
+        lam_n = jnp.where(good, lam_t, state.lam)
+        nu_n = jnp.where(good, nu_t, state.nu)
+        f_n = jnp.where(good, f_t, f)
+        theta_n = jnp.where(good, theta_t, theta)
+        damping = jnp.where(
+            good,
+            state.damping / 3.0,
+            jnp.maximum(10.0 * state.damping, 1e-4 * state.scale),
+        )
+        # The barrier problem solved to 10 mu: lower mu, start a new filter.
+        kkt_mu = self.kkt(problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, mu, goal=hard)
+        kkt_own = self.kkt(problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, 0.0, goal=hard)
+        h_n = self.goal_residual(problem, S_n)
+        goal_miss = _max_abs(h_n)
+        error = jnp.maximum(kkt_own.error(), goal_miss)
+        mu_min = self.tol / 10.0
+        update = good & (kkt_mu.error() <= 10.0 * mu) & (mu > mu_min)
+        mu_n = jnp.where(
+            update, jnp.maximum(mu_min, jnp.minimum(self.barrier_decrease * mu, mu**1.5)), mu
+        )
+        # Close to the goal: from now on the goal is an equality (Newton's method on it
+        # converges fast where the elastic penalty's curvature grows as 1 / mu).
+        switch = good & ~hard & (goal_miss <= self.goal_switch)
+        hard_n = hard | switch
+        theta_n = jnp.where(switch, theta_n + jnp.sum(jnp.abs(h_n)), theta_n)
+        size = filt_t.shape[0]
+        fresh_t = jnp.full((size,), jnp.inf, dtype).at[0].set(state.filter_theta[0])
+        fresh_p = jnp.full((size,), jnp.inf, dtype).at[0].set(-jnp.inf)
+        reset = update | switch
+        filt_t = jnp.where(reset, fresh_t, filt_t)
+        filt_p = jnp.where(reset, fresh_p, filt_p)
+        converged = good & (error <= self.tol)
+        stuck = damping > self.max_damping * state.scale
+        # Infeasible: stuck while violating the constraints, or the elastic problem solved
+        # with the goal missed (its multipliers reached the penalty).
+        infeasible = stuck & (jnp.maximum(kkt_own.feasibility, goal_miss) > jnp.sqrt(self.tol))
+        infeasible = infeasible | (
+            good & (mu <= self.tol / 10.0) & (kkt_own.error() <= self.tol) & (goal_miss > self.tol)
+        )
+        reason = jnp.select(
+            [converged, ~jnp.isfinite(f_n), infeasible, stuck],
+            [StopReason.KKT, StopReason.NONFINITE, StopReason.INFEASIBLE, StopReason.DAMPING],
+            default=RUNNING,
+        ).astype(jnp.int32)
+        state = _IPState(
+            S=S_n,
+            sigma=sig_n,
+            z=z_n,
+            lam=lam_n,
+            nu=nu_n,
+            barrier=mu_n,
+            f=f_n,
+            damping=damping,
+            scale=state.scale,
+            filter_theta=filt_t,
+            filter_phi=filt_p,
+            error=error,
+            infeasibility=theta_n,
+            hard=hard_n,
+            iteration=k + 1,
+            reason=reason,
+        )
+        return U_n, state, Report(f_n, good, 2 + j)
+
+    def terminate(self, problem, p, state):
+        return state.reason != RUNNING, state.reason
+
+    def postprocess(self, problem, p, state):
+        """The control, put back inside its bounds (it can overshoot them by the
+        feasibility tolerance; the interior-point slacks cannot), as IPOPT does."""
+        cons = self._constraints(problem)
+        return jnp.clip(p, cons.u_lower.astype(p.dtype), cons.u_upper.astype(p.dtype))
+
+
+def elastic_goal(h: Array, barrier: Array, penalty: Array) -> tuple[Array, Array, Array]:
+    """The barrier-smoothed ``l1`` penalty of a goal residual, elementwise.
+
+    ``phi(h) = min { rho (p + n) - mu (log p + log n) : p - n = h, p, n > 0 }``; the
+    minimiser in closed form (the positive root of ``2 rho n^2 + 2 (rho h - mu) n - mu h
+    = 0``, written without cancellation). Returns ``(phi, phi', phi'')``: the value, the
+    goal multiplier ``nu = rho - mu / p`` and its derivative; ``phi -> rho |h|`` as
+    ``mu -> 0``.
+    """
+    a = jnp.abs(h)
+    b = penalty * a - barrier
+    root = jnp.sqrt(b * b + 2.0 * penalty * barrier * a)
+    # The smaller of p and n (n for h > 0): mu |h| / (b + root) = (root - b) / (2 rho),
+    # the first form where b > 0 (no cancellation), the second elsewhere.
+    safe = jnp.where(b > 0, b + root, 1.0)
+    small = jnp.where(b > 0, barrier * a / safe, (root - b) / (2.0 * penalty))
+    big = small + a
+    value = penalty * (small + big) - barrier * (jnp.log(small) + jnp.log(big))
+    nu_abs = penalty - barrier / big  # the multiplier's size; its sign is h's
+    # d nu / dh = (mu / big^2) d big / d|h|, with d small / d|h| from the quadratic
+    # (its denominator is 2 root > 0).
+    dsmall = (barrier - 2.0 * penalty * small) / (4.0 * penalty * small + 2.0 * b)
+    curv = barrier / big**2 * (1.0 + dsmall)
+    return value, jnp.sign(h) * nu_abs, curv
+
+
+def _max_abs(x: Array) -> Array:
+    return jnp.max(jnp.abs(x), initial=0.0) if x.size else jnp.zeros((), x.dtype)
+
+
+def _max_step(x: Array, dx: Array, tau: Array, live: Array) -> Array:
+    """The largest ``alpha`` in ``(0, 1]`` with ``x + alpha dx >= (1 - tau) x``."""
+    ratio = jnp.where(live & (dx < 0), -tau * x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
