@@ -68,7 +68,7 @@ from ._lq_model import (
     penalty_blocks,
     residual_weights,
 )
-from .gauss_newton import check_scalar_task
+from .multiple_shooting import check_shooting_problem
 
 
 class Direction(eqx.Module):
@@ -216,17 +216,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         check_instance("integrator", self.integrator, RK4, "trajrep.RK4")
 
     def check(self, problem: Problem) -> None:
-        check_scalar_task(self, problem)
-        if not hasattr(problem.control, "interval_jacobians"):
-            raise TypeError(
-                f"{type(self).__name__} needs a SampledControl (its states and constraints "
-                f"live on the sample grid); got {type(problem.control).__name__}"
-            )
-        if not self.integrator.has_structured_adjoint:
-            raise TypeError(
-                f"{type(self).__name__} needs RK4 with adjoint='auto' or 'structured'; "
-                f"got {self.integrator!r}"
-            )
+        check_shooting_problem(self, problem)
 
     # --- the problem's functions on the lifted variables ---------------------------------
 

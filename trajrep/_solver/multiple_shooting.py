@@ -65,6 +65,23 @@ from ._lq_model import (
 from .gauss_newton import check_scalar_task
 
 
+def check_shooting_problem(solver, problem: Problem) -> None:
+    """What a lifted (multiple-shooting) solver needs: K1, a control whose steps depend on
+    their interval's two samples (its states live on the sample grid), the RK4 step
+    Jacobians."""
+    check_scalar_task(solver, problem)
+    if not hasattr(problem.control, "interval_jacobians"):
+        raise TypeError(
+            f"{type(solver).__name__} needs a SampledControl (its states live on the "
+            f"sample grid); got {type(problem.control).__name__}"
+        )
+    if not solver.integrator.has_structured_adjoint:
+        raise TypeError(
+            f"{type(solver).__name__} needs RK4 with adjoint='auto' or 'structured'; "
+            f"got {solver.integrator!r}"
+        )
+
+
 class _ShootingState(eqx.Module):
     S: Array  # shooting states (N + 1, n)
     lam: Array  # multipliers of the defects (N, n)
@@ -139,17 +156,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
         check_instance("integrator", self.integrator, RK4, "trajrep.RK4")
 
     def check(self, problem: Problem) -> None:
-        check_scalar_task(self, problem)
-        if not hasattr(problem.control, "interval_jacobians"):
-            raise TypeError(
-                f"{type(self).__name__} needs a SampledControl (its states live on the "
-                f"sample grid); got {type(problem.control).__name__}"
-            )
-        if not self.integrator.has_structured_adjoint:
-            raise TypeError(
-                f"{type(self).__name__} needs RK4 with adjoint='auto' or 'structured'; "
-                f"got {self.integrator!r}"
-            )
+        check_shooting_problem(self, problem)
 
     def defects(self, problem: Problem, S: Array, U: Array) -> Array:
         """``d_k = phi(s_k, a_k) - s_{k+1}``, shape ``(N, n)``."""
