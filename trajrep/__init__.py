@@ -25,6 +25,10 @@ from ._control import AbstractControl as AbstractControl
 from ._control import FourierControl as FourierControl
 from ._control import LegendreControl as LegendreControl
 from ._control import SampledControl as SampledControl
+from ._ecsa import BoxedControl as BoxedControl
+from ._ecsa import ExtendedSystem as ExtendedSystem
+from ._ecsa import ExtendedTaskMap as ExtendedTaskMap
+from ._ecsa import extend_problem as extend_problem
 from ._grid import TimeGrid as TimeGrid
 from ._implicit import implicit_solve as implicit_solve
 from ._integrate import RK4 as RK4

@@ -136,7 +136,7 @@ class Problem(eqx.Module):
                 if len(_CHECKED_SHAPES) >= _MAX_CACHED:
                     _CHECKED_SHAPES.pop(next(iter(_CHECKED_SHAPES)))
                 _CHECKED_SHAPES[key] = r  # the output dimension
-        _check_weights(self.task.weights, r, grid, dtype)
+        _check_weights(self.task.weights, r, grid, dtype, self.task.allows_zero_weights)
         _check_channel_weights("control_penalty", self.task.control_penalty, m, "control_dim m")
         _check_channel_weights("terminal_weights", self.task.terminal_weights, r, "output_dim r")
         if self.constraints is not None:
@@ -284,9 +284,13 @@ def _check_channel_weights(name: str, w, size: int, what: str) -> None:
         raise ValueError(f"{name} must be a scalar or have shape ({size},) ({what}); got {shape}")
 
 
-def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:
+def _check_weights(w, r: int, grid: TimeGrid, dtype, allow_zero: bool = False) -> None:
     """Positive, finite weights (a callable ``W(t)`` spot-checked at a few times)."""
-    expect = "finite and > 0"
+    expect = "finite and >= 0" if allow_zero else "finite and > 0"
+
+    def ok(values):
+        return np.all(np.isfinite(values)) and np.all(values >= 0 if allow_zero else values > 0)
+
     if callable(w):
         if not (is_concrete(grid.horizon) and is_concrete(w)):
             return
@@ -295,7 +299,7 @@ def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:
             values = np.asarray(jax.vmap(w)(jnp.asarray(ts, dtype=dtype)))
         except Exception:  # not vmappable eagerly (e.g. Python control flow): skip the spot check
             return
-        if not np.all(np.isfinite(values)) or not np.all(values > 0):
+        if not ok(values):
             raise ValueError(f"weights W(t) must be {expect}; got W({ts.tolist()}) = {values!r}")
         return
     a = as_real_array("weights", w)
@@ -303,5 +307,5 @@ def _check_weights(w, r: int, grid: TimeGrid, dtype) -> None:
         return
     if a.shape not in ((), (r,)):
         raise ValueError(f"weights must be a scalar or shape ({r},); got shape {a.shape}")
-    if not np.all(np.isfinite(a)) or not np.all(a > 0):
+    if not ok(a):
         raise ValueError(f"weights must be {expect}; got {w!r}")

@@ -65,6 +65,9 @@ class AbstractTaskMap(eqx.Module):
     def residual(self, t, y) -> Float[Array, " r"]:
         return y - self.desired(t)
 
+    allows_zero_weights: ClassVar[bool] = False
+    """Whether entries of ``weights`` may be 0 (a component carried by its terminal cost)."""
+
     is_sum_of_squares: ClassVar[bool] = False
     """Whether ``e_T`` is one scalar ``1/2 ||R||^2 + penalty`` (what least-squares solvers need)."""
 
