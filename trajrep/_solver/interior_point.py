@@ -127,6 +127,8 @@ class _IPState(eqx.Module):
     error: Array  # the KKT error E_0 at the current point
     infeasibility: Array  # theta at the current point
     hard: Bool[Array, ""]  # the goal is an equality (else elastic)
+    penalty_H: Array  # the quadratic control penalty's Hessian blocks (constant)
+    penalty_O: Array
     iteration: Int[Array, ""]
     reason: Int[Array, ""]
 
@@ -265,7 +267,12 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         goal_miss = _max_abs(self.goal_residual(problem, S))
         feas = jnp.maximum(feas, jnp.where(goal, goal_miss, 0.0))
         feas = jnp.maximum(feas, _max_abs(self.inequalities(problem, S, U) + sigma))
-        comp = _max_abs(sigma * z - barrier)
+        live = (
+            jnp.ones(sigma.shape, bool)
+            .at[0]
+            .set(jnp.asarray(self._constraints(problem).node_mask(sigma.shape[1])))
+        )
+        comp = _max_abs(jnp.where(live, sigma * z - barrier, 0.0))
         # IPOPT's s_d: large multipliers make an absolute stationarity test too strict.
         count = lam.size + nu.size + z.size
         s_max = 100.0
@@ -283,12 +290,14 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
 
     def direction(
         self, problem: Problem, S: Array, U: Array, sigma, z, lam, nu, barrier, damping,
-        exact: bool | Array = True, hard: bool | Array = True,
+        exact: bool | Array = True, hard: bool | Array = True, penalty_hessian=None,
     ) -> Direction:  # fmt: skip
         """The primal-dual Newton direction at ``(S, U, sigma, z, lam, nu)`` for the barrier
         parameter ``barrier``, with the LM ``damping`` on the controls, by one Riccati solve.
         ``exact``: try the exact Hessian of the Lagrangian first; ``hard``: the goal as an
-        equality of the Riccati solve (else elastic)."""
+        equality of the Riccati solve (else elastic); ``penalty_hessian``: the control
+        penalty's Hessian blocks ``(H, O)`` if known (the penalty is quadratic: its Hessian
+        is the same at every point)."""
         dtype = U.dtype
         n, m = S.shape[1], U.shape[1]
         cons = self._constraints(problem)
@@ -297,7 +306,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         Fq, P, Q = self.integrator.sample_jacobians(problem, S, U)
         sw, R = residual_weights(problem, S)
         D = output_jacobians(problem, S, sw)
-        H, O = penalty_blocks(problem, U)
+        H, O = penalty_blocks(problem, U) if penalty_hessian is None else penalty_hessian
         g_pen = jax.grad(problem.task.penalty)(U, problem.control, grid)
         d = self.defects(problem, S, U)
         c = cons.values(S, U, grid.ts)
@@ -399,7 +408,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         nu0 = jnp.zeros((len(cons.goal_indices),), dtype)
         # Damping scale: the Gauss-Newton curvature of the objective per unit control.
         D = output_jacobians(problem, S0, residual_weights(problem, S0)[0])
-        H, _ = penalty_blocks(problem, p0)
+        H, O = penalty_blocks(problem, p0)
         mass = problem.control.mass_diagonal(problem.grid)
         scale = (jnp.sum(D**2) + jnp.sum(jnp.abs(H))) / jnp.sum(mass) / p0.shape[1]
         scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
@@ -424,6 +433,8 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             error=error0,
             infeasibility=theta0,
             hard=hard0,
+            penalty_H=H,
+            penalty_O=O,
             iteration=jnp.asarray(0, jnp.int32),
             reason=jnp.asarray(RUNNING, jnp.int32),
         )
@@ -437,8 +448,9 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         mask = jnp.asarray(cons.node_mask(sigma.shape[1]))
         live = jnp.ones_like(sigma, dtype=bool).at[0].set(mask)
         dirn = self.direction(
-            problem, S, U, sigma, z, state.lam, state.nu, mu, state.damping, k > 0, state.hard
-        )
+            problem, S, U, sigma, z, state.lam, state.nu, mu, state.damping, k > 0, state.hard,
+            (state.penalty_H, state.penalty_O),
+        )  # fmt: skip
         finite = jnp.all(jnp.isfinite(dirn.dU)) & jnp.all(jnp.isfinite(dirn.dz))
         # Fraction to the boundary: sigma and z stay positive.
         tau = self.boundary_fraction
@@ -489,16 +501,17 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         def search_body(carry):
             j = carry[0]
             alpha = alpha_p * 0.5**j
-            ok, f_type, _ = trial(alpha)
-            return j + 1, ok, f_type, alpha
+            ok, f_type, point = trial(alpha)
+            return j + 1, ok, f_type, alpha, point
 
-        j, good, f_type, alpha = jax.lax.while_loop(
+        point0 = (S, U, sigma, f, theta)
+        j, good, f_type, alpha, point = jax.lax.while_loop(
             search_cond,
             search_body,
-            (jnp.asarray(0), jnp.asarray(False), jnp.asarray(False), alpha_p),
+            (jnp.asarray(0), jnp.asarray(False), jnp.asarray(False), alpha_p, point0),
         )
         good = good & finite
-        _, _, (S_t, U_t, sig_t, f_t, theta_t) = trial(alpha)
+        S_t, U_t, sig_t, f_t, theta_t = point
         az = jnp.minimum(alpha_z, 1.0)
         z_t = jnp.where(live, z + az * dirn.dz, mu)
         # IPOPT's safeguard: z stays within a factor kappa_sigma = 1e10 of mu / sigma.
@@ -523,8 +536,9 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             jnp.maximum(10.0 * state.damping, 1e-4 * state.scale),
         )
         # The barrier problem solved to 10 mu: lower mu, start a new filter.
-        kkt_mu = self.kkt(problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, mu, goal=hard)
         kkt_own = self.kkt(problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, 0.0, goal=hard)
+        comp_mu = _max_abs(jnp.where(live, sig_n * z_n - mu, 0.0))
+        kkt_mu = eqx.tree_at(lambda t: t.complementarity, kkt_own, comp_mu)
         h_n = self.goal_residual(problem, S_n)
         goal_miss = _max_abs(h_n)
         error = jnp.maximum(kkt_own.error(), goal_miss)
@@ -572,6 +586,8 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             error=error,
             infeasibility=theta_n,
             hard=hard_n,
+            penalty_H=state.penalty_H,
+            penalty_O=state.penalty_O,
             iteration=k + 1,
             reason=reason,
         )
