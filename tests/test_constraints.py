@@ -192,8 +192,8 @@ def test_box_obstacle_contains_the_box_and_its_corners():
     box = trajrep.Box(jnp.array([1.0, 2.0]), jnp.array([0.5, 0.25]))
     inside = [[1.0, 2.0], [1.5, 2.25], [0.5, 1.75], [1.49, 2.0]]  # centre, corners, a side
     for p in inside:
-        assert float(box(jnp.array(p + [0.0]))) >= 0.0
-    assert float(box(jnp.array([1.0, 2.4, 0.0]))) < 0.0  # 1.6 half-heights above the centre
+        assert float(box(jnp.array(p + [0.0]))[0]) >= 0.0
+    assert float(box(jnp.array([1.0, 2.4, 0.0]))[0]) < 0.0  # 1.6 half-heights above the centre
 
 
 def test_terminal_cost_and_per_channel_penalty_in_the_objective():

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_real_array, check_int, check_number, is_concrete
+from ._checks import as_real_array, check_int, is_concrete
 
 
 class AbstractObstacle(eqx.Module):
@@ -42,33 +42,60 @@ class AbstractObstacle(eqx.Module):
     indices: tuple[int, ...] = eqx.field(static=True, default=(0, 1), kw_only=True)
 
     @abc.abstractmethod
-    def value(self, position: Float[Array, " d"]) -> Float[Array, ""]:
-        """A smooth function of the position, ``<= 0`` outside the obstacle (feasible)."""
+    def value(self, position: Float[Array, " d"]) -> Float[Array, " k"]:
+        """Smooth functions of the position, ``<= 0`` outside the obstacle (feasible): one
+        value, or one per region of a vectorised obstacle."""
+
+    @property
+    def num_rows(self) -> int:
+        """How many constraint rows the obstacle adds per node (1 unless vectorised)."""
+        return 1
 
     def __call__(self, q: Array) -> Array:
-        return self.value(q[jnp.asarray(self.indices)])
+        return jnp.reshape(self.value(q[jnp.asarray(self.indices)]), (self.num_rows,))
 
 
 class Circle(AbstractObstacle):
     """The disc ``|p - center| < radius``; the constraint is ``radius² - |p - center|² <= 0``.
 
     To keep a vehicle of radius ``a`` clear of an obstacle of radius ``r``, give ``r + a``.
+    Many circles (a wall of them) are one ``Circle`` with ``center`` ``(k, 2)`` and
+    ``radius`` a scalar or ``(k,)``: one vectorised block of ``k`` rows, traced and
+    compiled once instead of ``k`` times.
 
     Attributes:
-        center: ``(2,)`` (or the length of ``indices``).
-        radius: ``> 0``.
+        center: ``(2,)`` (or the length of ``indices``), or ``(k, 2)``.
+        radius: ``> 0``, a scalar or ``(k,)``.
     """
 
     center: Float[Array, " d"]
     radius: float | Float[Array, ""]
 
     def __check_init__(self):
-        _check_region(self, "Circle", self.center)
-        check_number("Circle radius", self.radius, low=0.0, expect="a finite number > 0")
+        c = as_real_array("Circle center", self.center)
+        if c is not None and c.ndim == 2:
+            for row in c:
+                _check_region(self, "Circle", row)
+        else:
+            _check_region(self, "Circle", self.center)
+        r = as_real_array("Circle radius", self.radius)
+        if r is not None:
+            if r.shape not in ((), (self.num_rows,)):
+                raise ValueError(
+                    f"Circle radius must be a scalar or have shape ({self.num_rows},) (one per "
+                    f"center); got shape {r.shape}"
+                )
+            if not np.all(np.isfinite(r)) or not np.all(r > 0):
+                raise ValueError(f"Circle radius must be a finite number > 0; got {r.tolist()}")
+
+    @property
+    def num_rows(self) -> int:
+        shape = jnp.shape(self.center)
+        return shape[0] if len(shape) == 2 else 1
 
     def value(self, position):
         d = position - jnp.asarray(self.center, position.dtype)
-        return jnp.asarray(self.radius, position.dtype) ** 2 - jnp.sum(d * d)
+        return jnp.asarray(self.radius, position.dtype) ** 2 - jnp.sum(d * d, axis=-1)
 
 
 class Box(AbstractObstacle):
@@ -321,7 +348,8 @@ class Constraints(eqx.Module):
     @property
     def num_state_rows(self) -> int:
         """Inequality rows per node that involve the state only (bounds, obstacles)."""
-        return len(self._q_lower_idx) + len(self._q_upper_idx) + len(self.obstacles)
+        rows = sum(ob.num_rows for ob in self.obstacles)
+        return len(self._q_lower_idx) + len(self._q_upper_idx) + rows
 
     @property
     def num_control_rows(self) -> int:
@@ -336,7 +364,7 @@ class Constraints(eqx.Module):
             q[_ix(self._q_upper_idx)] - self.q_upper[_ix(self._q_upper_idx)],
             self.q_lower[_ix(self._q_lower_idx)] - q[_ix(self._q_lower_idx)],
         ]
-        rows += [jnp.reshape(ob(q), (1,)) for ob in self.obstacles]
+        rows += [ob(q) for ob in self.obstacles]
         if self.path is not None:
             rows.append(jnp.reshape(self.path(q, u, t), (-1,)))
         return jnp.concatenate([jnp.asarray(r, q.dtype) for r in rows])
@@ -399,9 +427,11 @@ def _check_point(cons: Constraints, what: str, q: np.ndarray, components) -> Non
     for j, ob in enumerate(cons.obstacles):
         if not set(ob.indices) <= fixed:
             continue
-        v = float(ob(jnp.asarray(q)))
-        if v > 0:
+        values = np.asarray(ob(jnp.asarray(q)))
+        i = int(np.argmax(values))
+        if values[i] > 0:
+            which = f"obstacles[{j}]" + (f" (region {i})" if values.size > 1 else "")
             raise ValueError(
-                f"{what} lies inside obstacles[{j}] ({type(ob).__name__}): its constraint value "
-                f"is {v:.6g} > 0 at position {q[list(ob.indices)].tolist()}"
+                f"{what} lies inside {which} ({type(ob).__name__}): its constraint value "
+                f"is {values[i]:.6g} > 0 at position {q[list(ob.indices)].tolist()}"
             )
