@@ -3,9 +3,10 @@
 ``python -m benchmarks.planning [--rounds R] [--json FILE] [--only NAME ...]``
 
 For every problem of :func:`benchmarks.planning_ipopt.problems` (parallel park N = 50 and
-100, three obstacles, the bounded Simulation 3), the same discretisation, cost, constraints
-and initial guess on both sides (``trajrep.planning`` builds trajrep's problem,
-``benchmarks.planning_problems`` the reference's, from the same numbers). Each round solves
+100, three obstacles, the bounded Simulation 3, car escape, the trailer dock), the same
+discretisation, cost, constraints and initial guess on both sides (``trajrep.planning``
+builds trajrep's problem, ``benchmarks.planning_problems`` the reference's, from the same
+numbers). Each round solves
 once with each (trajrep compiled beforehand; IPOPT's NLP built beforehand); the table
 reports the median time of each and the median of the per-round ratios.
 

@@ -8,7 +8,9 @@ Transcription (multiple shooting on trajrep's discretisation, the conventions of
 nodes and the control samples ``U``; one classical RK4 step per interval, stage controls
 ``(u_k, (u_k + u_{k+1})/2, (u_k + u_{k+1})/2, u_{k+1})``, is the defect constraint; ``q_0`` is
 fixed by equal bounds; control bounds at every sample and state bounds at every node are
-variable bounds; the obstacles are ``r² - |p - c|² <= 0`` at nodes ``1..N``; the goal is the
+variable bounds (the trailer's jack-knife limit among them); the obstacles are
+``r² - |p - c|² <= 0`` at nodes ``1..N``; the vector field is the problem's
+(:func:`casadi_field`: the unicycle or the car with a trailer); the goal is the
 equality ``q_N = q_f``; the objective is :func:`benchmarks.planning_problems.objective`.
 
 IPOPT runs with ``tol = constr_viol_tol = 1e-10`` and ``bound_relax_factor = 0``. By default
@@ -32,11 +34,14 @@ initial guess; ``max viol`` on the grid, ``cert`` from the accurate re-integrati
     parallel_park    100  0.035520198724199  3e-13     5.7e-08        1.3e-06    40
     three_obstacles  100  9.2133055235951    2e-14     2.5e-06        1.5e-03    232
     simulation3     1000  0.31238387954993   3e-12     -              0          24
+    car_escape       100  0.33162806769015   4e-13     4.3e-07        2.3e-03    81
+    trailer_dock     100  0.19064484695009   2e-11     2.0e-04        0          220
 
 The certified numbers are the discretisation's, not IPOPT's: the exact flow of the returned
 control leaves the RK4 nodes by ``O(h^4)`` (the terminal error), and the node-wise state and
 obstacle constraints say nothing about the path between the nodes (``cert path``: the park's
-``x`` box, ``r² - |p - c|²`` for the obstacles, 1.8 mm deep in distance).
+``x`` box, ``r² - |p - c|²`` for the obstacles, 1.8 mm deep in distance). The trailer dock's
+terminal error is larger (2e-4) because its step ``h = 0.12`` is four times the others'.
 """
 
 from __future__ import annotations
@@ -52,15 +57,16 @@ from scipy.integrate import solve_ivp
 from .casadi_peer import rk4_step
 from .planning_problems import (
     PlanningProblem,
+    car_escape,
     objective,
     parallel_park,
     simulation3,
     three_obstacles,
-    unicycle_field,
+    trailer_dock,
     violations,
 )
 
-__all__ = ["IPOPT_OPTIONS", "certify", "main", "problems", "solve_ipopt"]
+__all__ = ["IPOPT_OPTIONS", "casadi_field", "certify", "main", "problems", "solve_ipopt"]
 
 IPOPT_OPTIONS = {
     "ipopt.tol": 1e-10,
@@ -73,8 +79,37 @@ IPOPT_OPTIONS = {
 
 
 def problems() -> list[PlanningProblem]:
-    """The benchmark set: parallel park (N = 50, 100), three obstacles, bounded Simulation 3."""
-    return [parallel_park(50), parallel_park(100), three_obstacles(100), simulation3(1000)]
+    """The benchmark set: parallel park (N = 50, 100), three obstacles, bounded Simulation 3,
+    car escape, the car with a trailer backing into a dock."""
+    return [
+        parallel_park(50),
+        parallel_park(100),
+        three_obstacles(100),
+        simulation3(1000),
+        car_escape(100),
+        trailer_dock(100),
+    ]
+
+
+def casadi_field(ca, problem: PlanningProblem):
+    """``F(q, u)`` of ``problem.dynamics`` in CasADi symbols (as
+    :data:`benchmarks.planning_problems.FIELDS`)."""
+    if problem.dynamics == "unicycle":
+
+        def field(q, u):
+            return ca.vertcat(u[0] * ca.cos(q[2]), u[0] * ca.sin(q[2]), u[1])
+
+    elif problem.dynamics == "trailer_car":
+        (d,) = problem.parameters
+
+        def field(q, u):
+            turn = u[0] * ca.sin(q[3]) / d
+            along = u[0] * ca.cos(q[3])
+            return ca.vertcat(along * ca.cos(q[2]), along * ca.sin(q[2]), turn, u[1] - turn)
+
+    else:
+        raise ValueError(f"no CasADi vector field for dynamics {problem.dynamics!r}")
+    return field
 
 
 def _build(problem: PlanningProblem, options: dict):
@@ -83,10 +118,7 @@ def _build(problem: PlanningProblem, options: dict):
 
     n, m, N, h = problem.state_dim, problem.control_dim, problem.num_steps, problem.step
 
-    def field(q, u):
-        return ca.vertcat(u[0] * ca.cos(q[2]), u[0] * ca.sin(q[2]), u[1])
-
-    step = rk4_step(ca, field, n, m, h)
+    step = rk4_step(ca, casadi_field(ca, problem), n, m, h)
 
     q, r, u = ca.SX.sym("q", n), ca.SX.sym("r", n), ca.SX.sym("u", m)
     e = q - r
@@ -209,7 +241,7 @@ def _accurate_trajectory(problem: PlanningProblem, U: np.ndarray, per_interval: 
         ua, ub = U[k], U[k + 1]
 
         def rhs(t, q, ua=ua, ub=ub):
-            return unicycle_field(q, ua + (t / h) * (ub - ua))
+            return problem.field(q, ua + (t / h) * (ub - ua))
 
         sol = solve_ivp(
             rhs, (0.0, h), nodes[k], method="DOP853", rtol=1e-12, atol=1e-12, dense_output=True

@@ -37,12 +37,16 @@ held constant (the paper-era files discretise by ``rk3(model)``), and the termin
 ``1/2 (x_N - xf)ᵀQf(x_N - xf)``. Here the quadrature is the trapezoid rule over all nodes and
 the control is sampled (linear between samples), so the optimal values are *not* ALTRO's; the
 weights, bounds, goals, horizons and geometry are. "N" here is the number of intervals (Julia's
-``N`` counts knot points: ``N = 101`` knots is ``N = 100`` intervals here).
+``N`` counts knot points: ``N = 101`` knots is ``N = 100`` intervals here). The car escape is
+``Altro.jl`` ``problems/dubins_car.jl`` ``DubinsCar(:escape)`` too. The trailer dock
+(:func:`trailer_dock`, a car pulling one trailer, :func:`trailer_car_field`) has no public
+source: it is defined here.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
@@ -50,7 +54,11 @@ __all__ = [
     "CAR_RADIUS",
     "SIM3_U_MAX",
     "Circle",
+    "FIELDS",
+    "TRAILER_LENGTH",
     "PlanningProblem",
+    "car_escape",
+    "car_escape_circles",
     "circle_reference",
     "constraint_values",
     "max_violation",
@@ -61,6 +69,8 @@ __all__ = [
     "simulation3",
     "straight_line",
     "three_obstacles",
+    "trailer_car_field",
+    "trailer_dock",
     "unicycle_field",
     "violations",
 ]
@@ -91,9 +101,11 @@ class Circle:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PlanningProblem:
-    """A constrained tracking / planning problem for the unicycle on trajrep's grid.
+    """A constrained tracking / planning problem on trajrep's grid.
 
-    Dynamics ``q' = (u_0 cos q_2, u_0 sin q_2, u_1)``, ``q = (x, y, θ)``, ``u = (v, ω)``.
+    Dynamics ``q' = F(q, u)``, the vector field :data:`FIELDS` ``[dynamics]`` with the
+    ``parameters``: the unicycle ``q' = (u_0 cos q_2, u_0 sin q_2, u_1)``, ``q = (x, y, θ)``,
+    ``u = (v, ω)`` (the default), or the car with one trailer (:func:`trailer_car_field`).
 
     Attributes:
         name: a short identifier.
@@ -110,6 +122,8 @@ class PlanningProblem:
             ``(N + 1, n)`` (``q_guess`` need not be dynamically consistent).
         guess: how the guess was made, in words.
         source: where the problem's numbers come from.
+        dynamics: the key of the vector field in :data:`FIELDS`.
+        parameters: its parameters after ``(q, u)`` (the trailer length).
     """
 
     name: str
@@ -130,6 +144,12 @@ class PlanningProblem:
     q_guess: np.ndarray | None = None
     guess: str = ""
     source: str = ""
+    dynamics: str = "unicycle"
+    parameters: tuple[float, ...] = ()
+
+    def field(self, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``F(q, u)``, row-wise on stacks ``q (..., n)``, ``u (..., m)``."""
+        return FIELDS[self.dynamics](q, u, *self.parameters)
 
     @property
     def state_dim(self) -> int:
@@ -166,14 +186,42 @@ def unicycle_field(q: np.ndarray, u: np.ndarray) -> np.ndarray:
     return np.stack([u[..., 0] * np.cos(q[..., 2]), u[..., 0] * np.sin(q[..., 2]), u[..., 1]], -1)
 
 
-def rk4_step(q: np.ndarray, ua: np.ndarray, ub: np.ndarray, h: float) -> np.ndarray:
-    """One RK4 step with the stage controls ``(ua, um, um, ub)``, ``um = (ua + ub)/2``
-    (``trajrep._integrate._rk4_step_stages``); works row-wise on stacks of intervals."""
+def trailer_car_field(q: np.ndarray, u: np.ndarray, d: float) -> np.ndarray:
+    """The car with one trailer hitched at its rear axle (``trajrep.systems.TrailerCar``).
+
+    ``q = (x, y, θ, β)``: the trailer's axle midpoint, its heading, and the hitch angle
+    ``β = θ_car - θ``; ``u = (v, ω)``: the car's speed (at its rear axle, the hitch) and yaw
+    rate; ``d`` the hitch-to-trailer-axle length::
+
+        q' = (v cos β cos θ, v cos β sin θ, (v/d) sin β, ω - (v/d) sin β)
+
+    ``q (..., 4)``, ``u (..., 2)``, broadcasting.
+    """
+    q, u = np.asarray(q), np.asarray(u)
+    theta, beta, v, w = q[..., 2], q[..., 3], u[..., 0], u[..., 1]
+    turn = v * np.sin(beta) / d
+    along = v * np.cos(beta)
+    return np.stack([along * np.cos(theta), along * np.sin(theta), turn, w - turn], -1)
+
+
+FIELDS: dict[str, Callable[..., np.ndarray]] = {
+    "unicycle": unicycle_field,
+    "trailer_car": trailer_car_field,
+}
+"""The vector fields ``F(q, u, *parameters)`` by :attr:`PlanningProblem.dynamics`."""
+
+
+def rk4_step(
+    q: np.ndarray, ua: np.ndarray, ub: np.ndarray, h: float, field: Callable = unicycle_field
+) -> np.ndarray:
+    """One RK4 step of ``field`` (default the unicycle's) with the stage controls
+    ``(ua, um, um, ub)``, ``um = (ua + ub)/2`` (``trajrep._integrate._rk4_step_stages``); works
+    row-wise on stacks of intervals."""
     um = 0.5 * (ua + ub)
-    k1 = unicycle_field(q, ua)
-    k2 = unicycle_field(q + 0.5 * h * k1, um)
-    k3 = unicycle_field(q + 0.5 * h * k2, um)
-    k4 = unicycle_field(q + h * k3, ub)
+    k1 = field(q, ua)
+    k2 = field(q + 0.5 * h * k1, um)
+    k3 = field(q + 0.5 * h * k2, um)
+    k4 = field(q + h * k3, ub)
     return q + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
@@ -184,7 +232,7 @@ def rollout(problem: PlanningProblem, U: np.ndarray) -> np.ndarray:
     Q_states = np.empty((problem.num_steps + 1, problem.state_dim))
     Q_states[0] = problem.q0
     for k in range(problem.num_steps):
-        Q_states[k + 1] = rk4_step(Q_states[k], U[k], U[k + 1], h)
+        Q_states[k + 1] = rk4_step(Q_states[k], U[k], U[k + 1], h, problem.field)
     return Q_states
 
 
@@ -226,7 +274,7 @@ def constraint_values(problem: PlanningProblem, Q_states: np.ndarray, U: np.ndar
     terminal = np.abs(X[-1] - problem.goal) if problem.goal is not None else np.zeros(0)
     return dict(
         initial=np.abs(X[0] - problem.q0),
-        defects=np.abs(rk4_step(X[:-1], U[:-1], U[1:], problem.step) - X[1:]),
+        defects=np.abs(rk4_step(X[:-1], U[:-1], U[1:], problem.step, problem.field) - X[1:]),
         control=control,
         state=state,
         obstacles=obstacles,
@@ -445,3 +493,200 @@ def simulation3(
         source="trajrep.paper.simulation(3) (paper Sec. 4.2, Simulation 3), plus |u_i| <= u_max",
     )
     return _with_guess(problem_wo_guess, np.pi / 5, "the paper's u_0 = (pi/5, pi/5)")
+
+
+# --- Car escape (ALTRO). ----------------------------------------------------------------
+
+
+def car_escape_circles() -> tuple[Circle, ...]:
+    """The 170 circles of radius 0.5 of ALTRO's car escape, in the source's order.
+
+    Walls ``x = 0, 5, 10`` (``0 <= y <= 5``, 30 circles each), ``y = 0`` (``0 <= x <= 10``,
+    50), and the top walls ``y = 5`` for ``0 <= x <= 3`` and ``5 <= x <= 8`` (15 each): two
+    square cells side by side, open at the top for ``3 < x < 5`` and ``8 < x < 10``. Julia's
+    ``range(a, stop=b, length=s)`` is ``np.linspace(a, b, s)``. The corner circles
+    ``(0, 0)``, ``(0, 5)``, ``(5, 0)``, ``(5, 5)``, ``(10, 0)`` appear twice, as in the source.
+    """
+    r = 0.5
+    s1, s2, s3 = 30, 50, 15
+    centres = (
+        [(0.0, y) for y in np.linspace(0, 5, s1)]
+        + [(5.0, y) for y in np.linspace(0, 5, s1)]
+        + [(10.0, y) for y in np.linspace(0, 5, s1)]
+        + [(x, 0.0) for x in np.linspace(0, 10, s2)]
+        + [(x, 5.0) for x in np.linspace(0, 3, s3)]
+        + [(x, 5.0) for x in np.linspace(5, 8, s3)]
+    )
+    return tuple(Circle((float(x), float(y)), r) for x, y in centres)
+
+
+CAR_ESCAPE_WAYPOINTS = np.array(
+    [
+        [2.5, 2.5, 0.0],
+        [4.0, 5.0, 0.785],
+        [5.0, 6.25, 0.0],
+        [7.5, 6.25, -0.261],
+        [9.0, 5.0, -1.57],
+        [7.5, 2.5, 0.0],
+    ]
+)
+"""ALTRO's state guess ``X_guess`` of the car escape (rows ``(x, y, θ)``), which the source
+spreads over the knots by ``interp_rows``."""
+
+
+def car_escape_guess_control(num_steps: int, horizon: float = 3.0, speed: float = 4.5):
+    """A control ``(N + 1, 2)`` that drives the car around the middle wall: arcs and straights
+    at the constant speed ``speed``, the last two in reverse.
+
+    The route (from ``(2.5, 2.5)``, heading 0): a left quarter circle of radius 1.5 to
+    ``(4, 4)`` heading up; straight up to ``(4, 4.6)``; a right quarter circle of radius 1.3
+    through the left cell's top gap to ``(5.3, 5.9)``; straight along ``y = 5.9`` above the
+    middle wall to ``(7.7, 5.9)``; a right quarter circle of radius 1.3 down through the right
+    cell's gap to ``(9, 4.6)``; straight down to ``(9, 1.5)``; then in reverse a quarter circle
+    of radius 1 (heading back to 0) to ``(8, 2.5)`` and straight back to the goal
+    ``(7.5, 2.5)``. Every point of it is at least 0.3 clear of the circles. It is 14.6 long, so
+    at ``speed = 4.5`` (``|ω| <= 4.5``: within the bounds 5) the horizon ``T = 3`` ends in the
+    reversing arc.
+    Each piece is a constant ``(v, ω) = (±speed, speed/ρ)`` (``ρ`` its signed radius) held over
+    the samples in its time span; the rollout of the sampled control (linear between the
+    samples) follows the route to within a few centimetres.
+    """
+    quarter = np.pi / 2
+    # (length, turn rate / speed, direction): direction -1 drives backwards.
+    route = [
+        (1.5 * quarter, 1 / 1.5, 1.0),
+        (0.6, 0.0, 1.0),
+        (1.3 * quarter, -1 / 1.3, 1.0),
+        (2.4, 0.0, 1.0),
+        (1.3 * quarter, -1 / 1.3, 1.0),
+        (3.1, 0.0, 1.0),
+        (1.0 * quarter, 1.0, -1.0),
+        (0.5, 0.0, -1.0),
+    ]
+    ends = np.cumsum([length for length, _, _ in route]) / speed
+    ts = np.linspace(0.0, 1.0, num_steps + 1) * horizon
+    k = np.minimum(np.searchsorted(ends, ts, side="right"), len(route) - 1)
+    v = np.array([d * speed for _, _, d in route])[k]
+    w = np.array([c * speed for _, c, _ in route])[k]
+    return np.stack([v, w], axis=-1)
+
+
+def car_escape(num_steps: int = 100, naive: bool = False) -> PlanningProblem:
+    """The unicycle escapes a U-shaped trap of 170 circles to a goal beyond the wall it faces.
+
+    From ``(2.5, 2.5, 0)`` to the goal ``(7.5, 2.5, 0)`` (terminal equality) in ``T = 3`` s;
+    ``Q = 1e-3 I``, ``R = 1e-2 I``, ``Qf = 100 I``; ``|u_i| <= 5``; the circles of
+    :func:`car_escape_circles` (radius 0.5, no car radius added) at every node.
+
+    Source: ``Altro.jl`` ``problems/dubins_car.jl``, ``DubinsCar(:escape)`` (identical
+    numbers in ``Altro.jl`` ``problems/car_escape.jl`` and ``TrajectoryOptimization.jl``
+    ``problems/car_escape.jl``)::
+
+        x0 = [2.5, 2.5, 0.]; xf = [7.5, 2.5, 0.]; N = 101; tf = 3.0
+        Q = (1e-3)*I; R = (1e-2)*I; Qf = 100.0*I
+        r = 0.5; s1 = 30; s2 = 50; s3 = 15   # the circles, see car_escape_circles
+        obs = CircleConstraint(n, x, y, r);  add_constraint!(conSet, obs, 2:N-1)
+        bnd = BoundConstraint(n, m, u_min=-5., u_max=5.);  add_constraint!(conSet, bnd, 1:N-1)
+        goal = GoalConstraint(xf);  add_constraint!(conSet, goal, N:N)
+        U0 = [ones(m) for k = 1:N-1]
+        X_guess = [2.5 2.5 0.; 4. 5. .785; 5. 6.25 0.; 7.5 6.25 -.261; 9 5. -1.57; 7.5 2.5 0.]
+        initial_states!(prob, interp_rows(N, tf, X_guess'))
+
+    Differences: ``N = 101`` knots are 100 intervals here; the circles hold at every node
+    (the source skips the first and last knots, both clear of them); the control bound at
+    every sample; the trapezoid cost and the sampled control (see the module docstring).
+
+    Initial guess: the control :func:`car_escape_guess_control` (arcs and straights at speed
+    4.5 around the middle wall, ending in reverse) and its RK4 rollout, which is clear of
+    every circle and ends at ``(8.25, 2.04, -0.63)``. A control-only solver cannot take the
+    source's state guess; this control drives the same way. The naive start (``naive=True``):
+    the source's ``U0 = (1, 1)`` with its rollout (a circle of radius 1 inside the cell)
+    fails for both solvers at ``N = 100``: IPOPT stops at ``Infeasible_Problem_Detected``
+    after 150 iterations (objective 447.86, the goal missed by 2.99: the car pressed against
+    the cell's wall at ``x = 4.5``), trajrep's InteriorPoint uses up its 200 steps at the same
+    place (goal missed by 3.0). IPOPT from the source's guess (``U0`` with the interpolated
+    waypoint states) finds the same minimum as from this one (0.33162806769018, 78
+    iterations).
+    """
+    q0, qf = np.array([2.5, 2.5, 0.0]), np.array([7.5, 2.5, 0.0])
+    fields = dict(
+        name="car_escape",
+        horizon=3.0,
+        num_steps=num_steps,
+        q0=q0,
+        reference=np.tile(qf, (num_steps + 1, 1)),
+        Q=1e-3 * np.eye(3),
+        R=1e-2 * np.eye(2),
+        Qf=100.0 * np.eye(3),
+        u_lower=_box(-5.0, 2),
+        u_upper=_box(5.0, 2),
+        q_lower=_box(-np.inf, 3),
+        q_upper=_box(np.inf, 3),
+        obstacles=car_escape_circles(),
+        goal=qf,
+        source="Altro.jl problems/dubins_car.jl (DubinsCar(:escape)), problems/car_escape.jl",
+    )
+    if naive:
+        return _with_guess(fields, 1.0, "ALTRO's U0, naive: fails")
+    p = PlanningProblem(**fields)
+    u_guess = car_escape_guess_control(num_steps)
+    return dataclasses.replace(
+        p,
+        u_guess=u_guess,
+        q_guess=rollout(p, u_guess),
+        guess="control: arcs and straights around the middle wall (car_escape_guess_control); "
+        "states: its RK4 rollout",
+    )
+
+
+# --- Car with one trailer backing into a dock. --------------------------------------------
+
+TRAILER_LENGTH = 1.0
+"""``d`` of :func:`trailer_dock`: hitch (the car's rear axle) to the trailer's axle [m]."""
+
+
+def trailer_dock(num_steps: int = 100, u0: float = 0.1) -> PlanningProblem:
+    """A car with one trailer backs the trailer into a dock (:func:`trailer_car_field`).
+
+    ``q = (x, y, θ, β)`` (trailer axle, trailer heading, hitch angle), ``u = (v, ω)`` (the
+    car's speed and yaw rate), ``d =`` :data:`TRAILER_LENGTH` ``= 1``. From ``(0, 0, 0, 0)``
+    to the goal ``(2, -2, π/2, 0)`` (terminal equality) in ``T = 12`` s; ``Q = 1e-2 I``,
+    ``R = 1e-2 I``, ``Qf = 100 I``; ``|v| <= 1``, ``|ω| <= 1``; the jack-knife limit
+    ``|β| <= π/2`` as a state bound; circles (on the trailer's axle point) of radius 0.6 at
+    ``(1.1, -2.3)`` and ``(2.9, -2.3)`` (the dock's sides) and 0.8 at ``(2, -3.4)`` (its
+    back), so that the dock opens upwards and the trailer, ending up facing ``+y``, must
+    enter it in reverse.
+
+    Source: none, the problem is defined here. The model is LaValle, *Planning Algorithms*
+    (2006), Sec. 13.1.2.4, one trailer hitched at the car's rear axle, with the car's yaw rate
+    as a control (``trajrep.systems.TrailerCar``). No public truck-trailer benchmark of this
+    shape could be checked (the rockit/CasADi truck-trailer examples found are two-trailer,
+    off-axle-hitched, free-time problems in unidentified repositories).
+
+    Initial guess: the constant control ``u0`` (default ``(0.1, 0.1)``, the car creeps
+    forward turning left) and its RK4 rollout. IPOPT reaches the same minimum (0.190644847,
+    the last digits within 4e-9 relative) from ``u0 = 0``, ``0.1``, ``0.5`` and ``-0.1``: the
+    car drives forward to ``x ≈ 2.4``, then reverses into the dock, the speed and turn-rate
+    bounds active, ``max |β| = 0.72`` (the jack-knife bound inactive).
+    """
+    q0, qf = np.zeros(4), np.array([2.0, -2.0, np.pi / 2, 0.0])
+    fields = dict(
+        name="trailer_dock",
+        horizon=12.0,
+        num_steps=num_steps,
+        q0=q0,
+        reference=np.tile(qf, (num_steps + 1, 1)),
+        Q=1e-2 * np.eye(4),
+        R=1e-2 * np.eye(2),
+        Qf=100.0 * np.eye(4),
+        u_lower=_box(-1.0, 2),
+        u_upper=_box(1.0, 2),
+        q_lower=np.array([-np.inf, -np.inf, -np.inf, -np.pi / 2]),
+        q_upper=np.array([np.inf, np.inf, np.inf, np.pi / 2]),
+        obstacles=(Circle((1.1, -2.3), 0.6), Circle((2.9, -2.3), 0.6), Circle((2.0, -3.4), 0.8)),
+        goal=qf,
+        source="defined here; model: LaValle, Planning Algorithms, Sec. 13.1.2.4",
+        dynamics="trailer_car",
+        parameters=(TRAILER_LENGTH,),
+    )
+    return _with_guess(fields, u0, "the car creeps forward")
