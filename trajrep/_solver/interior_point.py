@@ -127,6 +127,7 @@ class _IPState(eqx.Module):
     error: Array  # the KKT error E_0 at the current point
     infeasibility: Array  # theta at the current point
     hard: Bool[Array, ""]  # the goal is an equality (else elastic)
+    switch_at: Array  # the goal residual below which the elastic goal becomes hard
     penalty_H: Array  # the quadratic control penalty's Hessian blocks (constant)
     penalty_O: Array
     iteration: Int[Array, ""]
@@ -177,8 +178,11 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         goal_penalty: the ``l1`` penalty weight of the elastic goal; must exceed the
             goal multipliers' size at the solution.
         goal_switch: the elastic goal becomes an equality once the goal residual's
-            largest component is below this (its curvature grows as ``1 / mu``, so
-            Newton's method on the equality finishes faster).
+            largest component is below this, in the goal's own units (Newton's method
+            on the equality converges fast once the linearised goal is reachable; the
+            elastic penalty's curvature grows as ``1 / mu`` near the goal). A start
+            already this close begins with the equality; when no step passes with the
+            equality, the goal is elastic again until 100 times closer.
         integrator: the RK4 integrator whose step defines the defects.
     """
 
@@ -195,7 +199,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     filter_margin: float = 1e-5
     goal: Literal["elastic", "equality"] = eqx.field(static=True, default="elastic")
     goal_penalty: float = 1e3
-    goal_switch: float = 1e-3
+    goal_switch: float = 1.0
     integrator: RK4 = RK4()
 
     supports_constraints: ClassVar[bool] = True
@@ -433,6 +437,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             error=error0,
             infeasibility=theta0,
             hard=hard0,
+            switch_at=jnp.asarray(self.goal_switch, dtype),
             penalty_H=H,
             penalty_O=O,
             iteration=jnp.asarray(0, jnp.int32),
@@ -547,15 +552,21 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         mu_n = jnp.where(
             update, jnp.maximum(mu_min, jnp.minimum(self.barrier_decrease * mu, mu**1.5)), mu
         )
-        # Close to the goal: from now on the goal is an equality (Newton's method on it
-        # converges fast where the elastic penalty's curvature grows as 1 / mu).
-        switch = good & ~hard & (goal_miss <= self.goal_switch)
-        hard_n = hard | switch
+        # Close to the goal: the goal becomes an equality (Newton's method on it converges
+        # fast where the elastic penalty's curvature grows as 1 / mu). If no step passes
+        # with the hard goal (its linearisation is not reachable from here), back to the
+        # elastic goal, which switches again only 100 times closer.
+        switch = good & ~hard & (goal_miss <= state.switch_at)
+        revert = ~good & hard & (self.goal == "elastic")
+        hard_n = (hard | switch) & ~revert
+        h_now = self.goal_residual(problem, S)
         theta_n = jnp.where(switch, theta_n + jnp.sum(jnp.abs(h_n)), theta_n)
+        theta_n = jnp.where(revert, theta_n - jnp.sum(jnp.abs(h_now)), theta_n)
+        switch_at = jnp.where(revert, 1e-2 * state.switch_at, state.switch_at)
         size = filt_t.shape[0]
         fresh_t = jnp.full((size,), jnp.inf, dtype).at[0].set(state.filter_theta[0])
         fresh_p = jnp.full((size,), jnp.inf, dtype).at[0].set(-jnp.inf)
-        reset = update | switch
+        reset = update | switch | revert
         filt_t = jnp.where(reset, fresh_t, filt_t)
         filt_p = jnp.where(reset, fresh_p, filt_p)
         converged = good & (error <= self.tol)
@@ -586,6 +597,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             error=error,
             infeasibility=theta_n,
             hard=hard_n,
+            switch_at=switch_at,
             penalty_H=state.penalty_H,
             penalty_O=state.penalty_O,
             iteration=k + 1,
