@@ -21,6 +21,7 @@ the number of inequality rows per node is static.
 from __future__ import annotations
 
 import abc
+import functools
 from collections.abc import Callable
 
 import equinox as eqx
@@ -30,6 +31,19 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import as_real_array, check_int, is_concrete
+
+
+def _real(name: str, x):
+    """``x`` as a float64 NumPy array (a JAX array or tracer as it is): an array leaf, so
+    another value is the same compiled program, and float64 whatever the JAX dtype
+    setting at construction."""
+    if isinstance(x, jax.Array):
+        return x
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be an array of real numbers; got {x!r}") from err
+    return a
 
 
 class AbstractObstacle(eqx.Module):
@@ -68,8 +82,10 @@ class Circle(AbstractObstacle):
         radius: ``> 0``, a scalar or ``(k,)``.
     """
 
-    center: Float[Array, " d"]
-    radius: float | Float[Array, ""]
+    # Arrays, not Python floats: another radius is then another value of the same
+    # compiled program, not a new program.
+    center: Float[Array, " d"] = eqx.field(converter=functools.partial(_real, "Circle center"))
+    radius: Float[Array, ""] = eqx.field(converter=functools.partial(_real, "Circle radius"))
 
     def __check_init__(self):
         c = as_real_array("Circle center", self.center)
@@ -113,8 +129,8 @@ class Box(AbstractObstacle):
         power: an even int ``>= 2`` (``2``: the circumscribed ellipse).
     """
 
-    center: Float[Array, " d"]
-    half_size: Float[Array, " d"]
+    center: Float[Array, " d"] = eqx.field(converter=functools.partial(_real, "Box center"))
+    half_size: Float[Array, " d"] = eqx.field(converter=functools.partial(_real, "Box half_size"))
     power: int = eqx.field(static=True, default=8)
 
     def __check_init__(self):
