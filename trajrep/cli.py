@@ -5,12 +5,18 @@ Usage::
     trajrep reproduce [1|2|3|all] [--out DIR] [--samples N] [--quiet] [--verbose] [--no-cache]
     trajrep solve K [--method NAME] [--samples N] [--gamma G] [--rho R]
                   [--multistart K --seed S] [--json FILE] [--quiet] [--verbose] [--no-cache]
+    trajrep plan [NAME | --list] [--solver NAME] [--samples N] [--json [FILE]] [--out DIR]
+                 [--gif FILE [--frames K]] [--quiet] [--verbose] [--no-cache]
 
 ``reproduce`` writes the figures of the paper's Figs. 3-15 as PNG
 (``sim1_controls.png``, ``sim1_path.png``, ...) and ``summary.json`` into
 ``--out``; ``solve`` prints a short table and optionally writes the same
 per-simulation record as JSON (``trajrep solve --simulation K`` is the same as
-``trajrep solve K``). The command sets up its own process in :func:`main`
+``trajrep solve K``); ``plan`` solves one of the ready-made constrained problems
+of :mod:`trajrep.planning` with :class:`trajrep.InteriorPoint` and prints a
+summary, or with ``--json`` its record (:func:`plan_record`), and optionally
+writes its figures (``--out``) and an animated GIF (``--gif``). The command sets
+up its own process in :func:`main`
 (:func:`trajrep.setup_application`: float64, XLA:CPU's small-loop threshold unless
 ``XLA_FLAGS`` is set, the persistent compilation cache unless ``--no-cache`` or
 ``TRAJREP_NO_CACHE``), never when the library is imported.
@@ -20,13 +26,15 @@ grid's resolution (unresolved) and passed its certificate; 1 an internal error (
 traceback); 2 a usage error, one line on stderr (a bad argument, or trajrep's input
 checks rejected the problem); 3 a solve did not succeed (stalled, max_steps,
 theta_max, diverged); 4 a solve succeeded but its result failed the certificate
-(:func:`trajrep.certify`). 3 wins over 4.
+(:func:`trajrep.certify`). 3 wins over 4. ``plan``: 0 converged, 3 any other end
+(infeasible, stalled, max_steps, diverged).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import math
 import os
@@ -90,12 +98,13 @@ EXIT_UNSUCCESSFUL = 3
 EXIT_UNCERTIFIED = 4
 EXIT_CODES = {
     EXIT_OK: "success: every solve converged, saturated or ended unresolved (at the grid's "
-    "resolution), and its result passed the certificate",
+    "resolution), and its result passed the certificate (plan: the solve converged)",
     EXIT_INTERNAL: "an internal error (a bug: the traceback is printed; please report it)",
     EXIT_USAGE: "usage error, one line on stderr: a bad argument, or trajrep's input checks "
     "rejected the problem (e.g. a K1-only method on Simulation 2)",
-    EXIT_UNSUCCESSFUL: "a solve did not succeed: it ended stalled, max_steps, theta_max or "
-    "diverged (the table's status and stop columns say how; reproduce still writes its files)",
+    EXIT_UNSUCCESSFUL: "a solve did not succeed: it ended stalled, max_steps, theta_max, "
+    "diverged or (plan) infeasible (the table's status and stop columns, or plan's summary, say "
+    "how; reproduce and plan still write their files)",
     EXIT_UNCERTIFIED: "every solve succeeded, but a result failed its certificate: its error "
     "does not survive an accurate re-integration (the table's certified column says FAIL)",
 }
@@ -581,6 +590,171 @@ def format_table(records: Sequence[dict[str, Any]]) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
+# --------------------------------------------------------------------------- planning
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanSolver:
+    """A solver of ``trajrep plan``: the ``--solver`` name, one line for ``--help``, and
+    how to build it."""
+
+    name: str
+    description: str
+    make: Callable[[], trajrep.AbstractSolver]
+
+
+PLAN_SOLVERS: dict[str, PlanSolver] = {
+    "interior-point": PlanSolver(
+        "interior-point",
+        "primal-dual interior point, Newton steps with the exact Hessian of the Lagrangian, "
+        "each one O(N) Riccati sweep (trajrep.InteriorPoint())",
+        lambda: trajrep.InteriorPoint(),
+    ),
+    "interior-point-gn": PlanSolver(
+        "interior-point-gn",
+        "the same with the Gauss-Newton Hessian: cheaper steps, linear convergence, so up "
+        "to 1000 iterations (InteriorPoint(hessian='gauss-newton', max_steps=1000))",
+        lambda: trajrep.InteriorPoint(hessian="gauss-newton", max_steps=1000),
+    ),
+}
+"""The ``trajrep plan --solver`` registry."""
+
+
+def plan_problems() -> list[dict[str, Any]]:
+    """The ready-made problems of :data:`trajrep.planning.PROBLEMS`: ``name``, ``N`` (its
+    default grid intervals) and ``description`` (its docstring's first line)."""
+    rows = []
+    for name, make in trajrep.planning.PROBLEMS.items():
+        default = inspect.signature(make).parameters.get("num_steps")
+        n = None if default is None or default.default is inspect.Parameter.empty else default
+        doc = (inspect.getdoc(make) or "").strip().splitlines()
+        rows.append(
+            {
+                "name": name,
+                "N": None if n is None else int(n.default),
+                "description": _plain(doc[0]) if doc else "",
+            }
+        )
+    return rows
+
+
+def _plain(text: str) -> str:
+    """A docstring line without its reST markup: ````x```` and ``:class:`~a.b.C``` read
+    ``x`` and ``C``."""
+    text = re.sub(r":\w+:`~?(?:[\w.]*\.)?([^`]+)`", r"\1", text)
+    return text.replace("``", "")
+
+
+def format_plan_list(rows: Sequence[dict[str, Any]]) -> str:
+    """One line per problem: its name, default N and description."""
+    width = max(len(r["name"]) for r in rows)
+    ns = [("-" if r["N"] is None else f"N = {r['N']}") for r in rows]
+    n_width = max(map(len, ns))
+    return "\n".join(
+        f"{r['name']:<{width}}  {n:<{n_width}}  {r['description']}".rstrip()
+        for r, n in zip(rows, ns, strict=True)
+    )
+
+
+INFLATION = {"three_obstacles": trajrep.planning.CAR_RADIUS}
+"""How much of the obstacles' radii is the car's, by problem (``three_obstacles`` grows its
+posts by :data:`trajrep.planning.CAR_RADIUS`; the others give their obstacles as the
+constraints keep the reference point out of them): the figures fill each obstacle to its
+own radius, the constraint's disc dashed around."""
+
+GIF_FRAMES = 40
+"""Frames of ``trajrep plan --gif`` (4 s at 10 frames per second, a few hundred KB)."""
+
+PLAN_RESULT_FIELDS = ("objective", "max_violation", "violations")
+"""The fields of a plan record that describe the result; ``null`` for a diverged solve."""
+
+
+def plan_record(
+    name: str,
+    problem: trajrep.Problem,
+    sol: trajrep.Solution,
+    solver: PlanSolver,
+    *,
+    first_call_s: float,
+    time_s: float,
+) -> dict[str, Any]:
+    """The JSON record of one ``trajrep plan`` solve.
+
+    ``objective`` is the final e_T (``sol.error_final[0]``: running cost, control penalty
+    and terminal cost); ``violations`` the largest violation of each kind on the grid
+    (:meth:`trajrep.Constraints.violations` of the solution's states and controls) and
+    ``max_violation`` the largest of them; ``iterations`` the accepted plus the rejected
+    steps; ``time_s`` a second, compiled call and ``first_call_s`` the first (trace,
+    compile and solve). ``success`` is the status's :attr:`trajrep.Status.successful`: a
+    solve that did not succeed (infeasible, stalled, ...) is no plan, whatever its fields
+    say. A diverged solve has no result: :data:`PLAN_RESULT_FIELDS` are ``None``.
+    """
+    cons = problem.constraints
+    viol = {}
+    if cons is not None:
+        viol = {k: _number(v) for k, v in cons.violations(sol.states, sol.controls, sol.ts).items()}
+    finite = [v for v in viol.values() if v is not None]
+    rec = {
+        "problem": name,
+        "N": int(problem.grid.num_steps),
+        "solver": solver.name,
+        "status": sol.status_name,
+        "success": bool(trajrep.Status(int(sol.status)).successful),
+        "reason": sol.reason_name,
+        "message": sol.message,
+        "objective": _number(sol.error_final[0]),
+        "max_violation": (None if len(finite) < len(viol) else max(finite, default=0.0)),
+        "violations": viol,
+        "iterations": int(sol.num_steps + sol.num_rejected),
+        "steps": int(sol.num_steps),
+        "rejected": int(sol.num_rejected),
+        "time_s": time_s,
+        "first_call_s": first_call_s,
+        "compile_s": max(first_call_s - time_s, 0.0),
+    }
+    if rec["status"] == "diverged":
+        for key in PLAN_RESULT_FIELDS:
+            rec[key] = None
+    return rec
+
+
+def _g(x: float | None, fmt: str = ".3g") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def format_plan(rec: dict[str, Any]) -> str:
+    """The short human summary of a plan record. A solve that did not succeed shows how
+    it ended and how far its end point is from feasible, never an objective."""
+    who = f"{rec['problem']} (N = {rec['N']}, {rec['solver']})"
+    runs = f"{rec['iterations']} iterations ({rec['steps']} steps, {rec['rejected']} rejected)"
+    kinds = ", ".join(f"{k} {_g(v)}" for k, v in rec["violations"].items())
+    if rec["success"]:
+        lines = [
+            f"{who}: {rec['status']} [{rec['reason']}] after {runs}",
+            f"  objective      {_g(rec['objective'], '.10g')}",
+            f"  max violation  {_g(rec['max_violation'])}" + (f" ({kinds})" if kinds else ""),
+        ]
+    else:
+        lines = [
+            f"{who}: did not succeed: {rec['status']} [{rec['reason']}] after {runs}",
+            f"  {rec['message']}",
+        ]
+        if rec["status"] == "diverged":
+            lines.append("  no result")
+        elif rec["max_violation"]:
+            lines.append(
+                f"  no plan: the constraints are violated by {_g(rec['max_violation'])}"
+                + (f" ({kinds})" if kinds else "")
+            )
+        else:
+            lines.append("  no plan: the constraints hold, but the solve did not reach an optimum")
+    lines.append(
+        f"  time           solve {_seconds(rec['time_s'], 3)} (a second, compiled call), "
+        f"first call {_seconds(rec['first_call_s'])} (with compilation)"
+    )
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------- arguments
 
 
@@ -724,6 +898,126 @@ def _method(text: str) -> Method:
         ) from None
 
 
+def _plan_name(text: str) -> str:
+    if text not in trajrep.planning.PROBLEMS:
+        raise argparse.ArgumentTypeError(
+            f"unknown planning problem {text!r}: choose from "
+            f"{', '.join(trajrep.planning.PROBLEMS)} (trajrep plan --list)"
+        )
+    return text
+
+
+def _plan_solver(text: str) -> PlanSolver:
+    try:
+        return PLAN_SOLVERS[text]
+    except KeyError:
+        raise argparse.ArgumentTypeError(
+            f"unknown solver {text!r}: choose from {', '.join(PLAN_SOLVERS)}"
+        ) from None
+
+
+def _add_process_options(parser: argparse.ArgumentParser, verbose_help: str) -> None:
+    parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    parser.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="leave JAX's persistent compilation cache off (as TRAJREP_NO_CACHE=1 does)",
+    )
+    parser.add_argument("--verbose", action="store_true", help=verbose_help)
+
+
+def _add_plan_parser(commands) -> argparse.ArgumentParser:
+    problems = _table([(r["name"], f"N = {r['N']}: {r['description']}") for r in plan_problems()])
+    solvers = _table([(m.name, m.description) for m in PLAN_SOLVERS.values()])
+    plan = commands.add_parser(
+        "plan",
+        help="solve a ready-made constrained planning problem; print a summary or JSON, "
+        "write figures and a GIF",
+        description="Solve one of the ready-made constrained motion-planning problems of "
+        "trajrep.planning (control and state bounds, obstacles, a goal pose) with the "
+        "interior-point method and print a short summary: the status, the objective, the "
+        "largest constraint violation on the grid (per kind: control, state, path, terminal), "
+        "the iterations and the solve time (a second, compiled call). A solve that did not "
+        "succeed (e.g. infeasible) is reported as no plan. Without NAME (or with --list): "
+        "list the problems.",
+        usage="trajrep plan [-h] [NAME | --list] [--solver NAME] [--samples N] "
+        "[--json [FILE]]\n"
+        "                    [--out DIR] [--gif FILE [--frames K]] [--quiet] [--verbose] "
+        "[--no-cache]",
+        formatter_class=_HelpFormatter,
+        epilog=f"problems (NAME):\n{problems}\n\nsolvers (--solver NAME):\n{solvers}\n\n"
+        "--json: the record's fields are problem, N, solver, status, success, reason, "
+        "message, objective, max_violation, violations (control, state, path, terminal), "
+        "iterations (steps + rejected), steps, rejected, time_s (the solve, compiled), "
+        "first_call_s (with compilation), compile_s, and figures and gif (the files "
+        "written).\n\n" + EXIT_EPILOG,
+    )
+    plan.add_argument(
+        "name",
+        nargs="?",
+        type=_plan_name,
+        default=None,
+        metavar="NAME",
+        help=f"the problem: {', '.join(trajrep.planning.PROBLEMS)} (none: list them)",
+    )
+    plan.add_argument(
+        "--list", action="store_true", help="list the problems, one line each (with --json: JSON)"
+    )
+    plan.add_argument(
+        "--solver",
+        type=_plan_solver,
+        default=PLAN_SOLVERS["interior-point"],
+        metavar="NAME",
+        help=f"one of {', '.join(PLAN_SOLVERS)} (default interior-point)",
+    )
+    plan.add_argument(
+        "--samples",
+        type=_samples,
+        default=None,
+        metavar="N",
+        help="time-grid intervals N, N + 1 control samples (default: the problem's own, "
+        "see the list)",
+    )
+    plan.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        default=None,
+        metavar="FILE",
+        help="print the record as JSON on stdout instead of the summary; --json FILE "
+        "writes it to FILE and prints the summary",
+    )
+    plan.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write the figures NAME_path.png (the path among the obstacles and bounds, "
+        "with the vehicle drawn along it) and NAME_controls.png (the controls and their "
+        "bounds) into DIR",
+    )
+    plan.add_argument(
+        "--gif",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write an animated GIF of the vehicle moving along the path",
+    )
+    plan.add_argument(
+        "--frames",
+        type=_positive_int("--frames", 2),
+        default=GIF_FRAMES,
+        metavar="K",
+        help=f"frames of the GIF, evenly spaced in time, at 10 per second (default {GIF_FRAMES})",
+    )
+    _add_process_options(
+        plan,
+        "print where the time goes on stderr: the startup, the first call (trace + compile "
+        "+ solve), the solve alone (a second, compiled call), the figures",
+    )
+    return plan
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``trajrep``."""
     parser = _Parser(
@@ -850,7 +1144,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=_positive_int("--seed", 0), default=0, metavar="S", help="multistart seed"
     )
     sol.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the record")
-    parser.commands = {"reproduce": rep, "solve": sol}
+    plan = _add_plan_parser(commands)
+    parser.commands = {"reproduce": rep, "solve": sol, "plan": plan}
     return parser
 
 
@@ -874,6 +1169,30 @@ def _resolve_solve_arguments(args, sub: argparse.ArgumentParser) -> None:
         )
     if args.json is not None and args.json.is_dir():
         sub.error(f"argument --json: {str(args.json)!r} is a directory, expected a file name")
+
+
+def _resolve_plan_arguments(args, sub: argparse.ArgumentParser) -> None:
+    """``--json NAME`` (the problem's name taken as the JSON file) means ``NAME --json``;
+    the checks of the output paths. Errors go through ``sub.error`` (exit status 2)."""
+    if (
+        args.name is None
+        and args.json not in (None, "-")
+        and args.json in trajrep.planning.PROBLEMS
+    ):
+        args.name, args.json = args.json, "-"
+    if args.list and args.name is not None:
+        sub.error(f"--list lists the problems; give it without a NAME (got {args.name!r})")
+    if args.name is None:
+        extra = [o for o, v in (("--out", args.out), ("--gif", args.gif)) if v is not None]
+        if extra:
+            sub.error(
+                f"argument {extra[0]}: needs a problem NAME (trajrep plan NAME {extra[0]} ...)"
+            )
+        return
+    if args.json not in (None, "-") and Path(args.json).is_dir():
+        sub.error(f"argument --json: {args.json!r} is a directory, expected a file name")
+    if args.gif is not None and args.gif.is_dir():
+        sub.error(f"argument --gif: {str(args.gif)!r} is a directory, expected a file name")
 
 
 # --------------------------------------------------------------------------- commands
@@ -1031,6 +1350,107 @@ def _solve(args) -> int:
     return exit_status([rec])
 
 
+def _plan_list(args) -> int:
+    rows = plan_problems()
+    print(json.dumps(rows, indent=2) if args.json == "-" else format_plan_list(rows))
+    if args.json not in (None, "-"):
+        _write(Path(args.json), json.dumps(rows, indent=2) + "\n")
+    return EXIT_OK
+
+
+def _plan(args) -> int:
+    name, method = args.name, args.solver
+    problem = trajrep.planning.problem(name, args.samples)
+    solver = method.make()
+    try:
+        check_entry(problem, solver)
+    except (TypeError, ValueError) as exc:
+        raise UsageError(f"{name} with --solver {method.name}: {_one_line(exc)}") from None
+    out: Path | None = args.out
+    if out is not None:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UsageError(
+                f"argument --out: cannot create {str(out)!r}: {_one_line(exc)}"
+            ) from None
+    drawing = out is not None or args.gif is not None
+    with _progress_bar(2 + drawing, args.quiet) as bar:
+        bar.set_description(f"{name}: compiling")
+        before = _JAX_TIMES.snapshot()
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(trajrep.solve(problem, solver))
+        first = time.perf_counter() - t0
+        parts = _JAX_TIMES.since(before)
+        bar.update()
+        bar.set_description(f"{name}: solving")
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(trajrep.solve(problem, solver))
+        second = time.perf_counter() - t0
+        bar.update()
+        rec = plan_record(name, problem, sol, method, first_call_s=first, time_s=second)
+        rec["first_call_parts"] = parts
+        rec["figures"], rec["gif"] = [], None
+        if drawing:
+            bar.set_description(f"{name}: plotting")
+            t0 = time.perf_counter()
+            rec["figures"], rec["gif"] = _plan_files(args, problem, sol)
+            rec["plot_s"] = time.perf_counter() - t0
+            bar.update()
+    if args.verbose:
+        plotted = f", figures {_seconds(rec['plot_s'])}" if drawing else ""
+        _say(
+            f"{name} ({method.name}): first call {_seconds(first)} ({_first_call_parts(rec)}), "
+            f"solve {_seconds(second, 3)} (a second, compiled call){plotted}"
+        )
+    if args.json == "-":
+        print(json.dumps(rec, indent=2))
+    else:
+        print(format_plan(rec))
+        if rec["figures"]:
+            print(f"wrote {len(rec['figures'])} figures to {out}/")
+        if rec["gif"]:
+            print(f"wrote {rec['gif']}")
+        if args.json is not None:
+            _write(Path(args.json), json.dumps(rec, indent=2) + "\n")
+    return EXIT_OK if rec["success"] else EXIT_UNSUCCESSFUL
+
+
+def _plan_files(args, problem, sol) -> tuple[list[str], str | None]:
+    """Write the figures into ``--out`` and the GIF to ``--gif`` (whatever the outcome: a
+    solve that did not succeed says so in the titles)."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless; before pyplot is imported through trajrep.plot
+    import matplotlib.pyplot as plt
+
+    from . import plot
+
+    figures, gif = [], None
+    inflation = INFLATION.get(args.name, 0.0)
+    if args.out is not None:
+        figs = plot.planning_figures(problem, sol, name=args.name, inflation=inflation)
+        for key, fig in figs.items():
+            path = args.out / f"{args.name}_{key}.png"
+            try:
+                fig.savefig(path, dpi=100)
+            except OSError as exc:
+                raise UsageError(f"cannot write {str(path)!r}: {_one_line(exc)}") from None
+            finally:
+                plt.close(fig)
+            figures.append(path.name)
+    if args.gif is not None:
+        try:
+            args.gif.parent.mkdir(parents=True, exist_ok=True)
+            plot.save_plan_gif(
+                problem, sol, args.gif, name=args.name, inflation=inflation, frames=args.frames
+            )
+        except OSError as exc:
+            raise UsageError(f"cannot write {str(args.gif)!r}: {_one_line(exc)}") from None
+        gif = str(args.gif)
+    return figures, gif
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``trajrep`` console script and ``python -m trajrep``.
 
@@ -1038,9 +1458,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv: the arguments (default ``sys.argv[1:]``).
 
     Returns:
-        The exit status (:data:`EXIT_CODES`): 0 success, 3 a solve did not succeed,
-        4 a result failed its certificate. Usage errors (bad arguments, or trajrep's
-        input checks rejecting the problem) print one line on stderr and raise
+        The exit status (:data:`EXIT_CODES`): 0 success, 3 a solve did not succeed
+        (``plan``: did not converge), 4 a result failed its certificate. Usage errors
+        (bad arguments, or trajrep's input checks rejecting the problem) print one line
+        on stderr and raise
         ``SystemExit(2)``.
     """
     parser = build_parser()
@@ -1048,12 +1469,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.commands[args.command]
     if args.command == "solve":
         _resolve_solve_arguments(args, sub)
+    if args.command == "plan":
+        _resolve_plan_arguments(args, sub)
+        if args.list or args.name is None:
+            try:
+                return _plan_list(args)  # nothing to compute: no process setup
+            except UsageError as exc:
+                sub.error(str(exc))
     # Float64 (the paper's errors fall by 10 decades), XLA:CPU's loop threshold unless
     # the user set XLA_FLAGS, the compilation cache unless opted out: trajrep._app.
     setup = setup_application(cache=not args.no_cache)
     _startup(args, setup)
     try:
-        status = _reproduce(args) if args.command == "reproduce" else _solve(args)
+        command = {"reproduce": _reproduce, "solve": _solve, "plan": _plan}[args.command]
+        status = command(args)
     except UsageError as exc:
         sub.error(str(exc))
     _finish(args)
