@@ -199,7 +199,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     filter_margin: float = 1e-5
     goal: Literal["elastic", "equality"] = eqx.field(static=True, default="elastic")
     goal_penalty: float = 1e3
-    goal_switch: float = 1.0
+    goal_switch: float = 0.1
     integrator: RK4 = RK4()
 
     supports_constraints: ClassVar[bool] = True
