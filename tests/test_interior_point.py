@@ -87,7 +87,7 @@ def _dense_kkt(a):
 def test_riccati_with_a_goal_and_a_state_gradient_equals_the_dense_kkt_solve():
     a = _random_lq(0)
     args = {k: jnp.asarray(v) for k, v in a.items() if k not in ("terminal", "gq", "curvature")}
-    dq, du, lam, nu = solve_lq_kkt(
+    dq, du, lam, nu = jax.jit(solve_lq_kkt)(
         **args,
         curvature=jnp.asarray(a["curvature"]),
         gq=jnp.asarray(a["gq"]),
@@ -191,10 +191,11 @@ def test_interior_point_direction_equals_a_dense_newton_step(hard):
     x0 = jnp.concatenate(
         [S[1:].ravel(), U.ravel(), sigma[live], z[live], lam.ravel()] + ([nu] if hard else [])
     )
-    J = np.asarray(jax.jacfwd(residual)(x0))
-    dx = np.linalg.solve(J, -np.asarray(residual(x0)))
+    J = np.asarray(jax.jit(jax.jacfwd(residual))(x0))
+    dx = np.linalg.solve(J, -np.asarray(jax.jit(residual)(x0)))
     dS_ref, dU_ref, sig_ref, z_ref, lam_ref, nu_ref = unpack(x0 + dx)
-    d = solver.direction(problem, S, U, sigma, z, lam, nu, mu, 0.0, exact=True, hard=hard)
+    direction = eqx.filter_jit(solver.direction)
+    d = direction(problem, S, U, sigma, z, lam, nu, mu, 0.0, exact=True, hard=hard)
     assert bool(d.exact)
     np.testing.assert_allclose(d.dS, dS_ref - S, atol=1e-9)
     np.testing.assert_allclose(d.dU, dU_ref - U, atol=1e-9)
@@ -235,14 +236,18 @@ def test_solution_satisfies_the_kkt_conditions(obstacles):
         return S_, x[S[1:].size :].reshape(U.shape)
 
     x0 = jnp.concatenate([S[1:].ravel(), U.ravel()])
-    grad_f = np.asarray(jax.grad(lambda x: solver.objective(problem, *flat(x)))(x0))
-    A = np.concatenate(
-        [
-            np.asarray(jax.jacfwd(lambda x: solver.defects(problem, *flat(x)).ravel())(x0)),
-            np.asarray(jax.jacfwd(lambda x: solver.goal_residual(problem, flat(x)[0]))(x0)),
-        ]
-    )
-    C = np.asarray(jax.jacfwd(lambda x: solver.inequalities(problem, *flat(x))[active])(x0))
+
+    def derivatives(x):
+        return (
+            jax.grad(lambda x: solver.objective(problem, *flat(x)))(x),
+            jax.jacfwd(lambda x: solver.defects(problem, *flat(x)).ravel())(x),
+            jax.jacfwd(lambda x: solver.goal_residual(problem, flat(x)[0]))(x),
+            jax.jacfwd(lambda x: solver.inequalities(problem, *flat(x)))(x),
+        )
+
+    grad_f, Ad, Ag, Call = (np.asarray(a) for a in jax.jit(derivatives)(x0))
+    A = np.concatenate([Ad, Ag])
+    C = Call[active]
     M = np.concatenate([A, C]).T
     y, *_ = np.linalg.lstsq(M, -grad_f, rcond=None)
     z = y[A.shape[0] :]
