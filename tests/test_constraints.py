@@ -153,7 +153,7 @@ def test_constraints_built_for_another_system():
         ),
         (
             dict(control_penalty=jnp.array([1.0, -1.0])),
-            "control_penalty must be a finite number >= 0 or a vector",
+            "control_penalty must be a vector of finite numbers >= 0",
         ),
         (
             dict(terminal_weights=jnp.array([1.0, 1.0])),

@@ -21,7 +21,8 @@ def _check_nonnegative_entries(name: str, x) -> None:
     if a is None:
         return
     if a.ndim > 1 or not np.all(np.isfinite(a)) or not np.all(a >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0 or a vector of them; got {x!r}")
+        what = "a finite number >= 0" if a.ndim == 0 else "a vector of finite numbers >= 0"
+        raise ValueError(f"{name} must be {what}; got {x!r}")
 
 
 class AbstractTaskMap(eqx.Module):
