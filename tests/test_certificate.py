@@ -27,7 +27,9 @@ def test_zigzag_control_is_flagged():
 def test_smooth_flow_solution_is_certified():
     # The explicit flow's end is smooth and well inside the grid's resolution; the linearly
     # implicit flow runs to the resolution limit (its 1 % bound: tests/test_stiff_flow.py).
-    sim = trajrep.paper.simulation(3, 60)
+    # N = 100: the explicit solve of Simulation 3 that tests/test_batch.py, test_flow.py and
+    # test_checks.py compile too (one program, from the run's compilation cache).
+    sim = trajrep.paper.simulation(3, 100)
     sol = trajrep.solve(sim.problem, sim.solver(theta_solver=diffrax.Tsit5()))
     cert = jax.jit(lambda p: certify(sim.problem, p))(sol.control)
     assert bool(cert.ok)

@@ -149,12 +149,13 @@ def test_solve_multiple_shooting_with_a_penalty(tmp_path, capsys):
 
 def test_python_dash_m(tmp_path):
     path = tmp_path / "sim2.json"
+    # At N: the solve compiled in this run already (reproduce), loaded from the cache.
     proc = trajrep_cli(
-        "solve", "--simulation", "2", "--samples", "50", "--quiet", "--json", str(path)
+        "solve", "--simulation", "2", "--samples", str(N), "--quiet", "--json", str(path)
     )
     rec = json.loads(path.read_text())
     assert proc.returncode == expected_exit([rec]), proc.stderr
-    assert rec["simulation"] == 2 and rec["samples"] == 50
+    assert rec["simulation"] == 2 and rec["samples"] == N
     assert rec["status"] in STATUSES and rec["error_final"] < rec["error_initial"]
 
 

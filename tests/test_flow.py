@@ -15,7 +15,7 @@ import pytest
 
 import trajrep
 
-N = 200
+N = 100
 
 
 def exponential_stretch(sol, gamma):

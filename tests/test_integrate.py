@@ -1,6 +1,7 @@
 """The two integrator kinds, and the exactness of the discrete adjoint."""
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,8 +45,11 @@ def case(request):
     return request.param, problem, p
 
 
+@eqx.filter_jit
 def jacobian(problem, integrator, p):
-    return jax.jit(lambda p_: integrator.errors_and_jacobian(problem, p_)[:2])(p)
+    # One trace per (problem, integrator) in this process: the tests below ask for the same
+    # Jacobians several times.
+    return integrator.errors_and_jacobian(problem, p)[:2]
 
 
 def test_structured_adjoint_equals_autodiff(case):
@@ -74,13 +78,17 @@ def test_step_jacobians_from_stage_states_equal_jacobian_of_the_step(case):
     plain = jax.jit(lambda p_: integ.rollout(problem, p_))(p)
     np.testing.assert_allclose(states, plain, rtol=1e-13, atol=1e-13)  # fused differently
     np.testing.assert_array_equal(stages[:, 0], states[:-1])
-    a = problem.control.stage_controls(p, problem.grid)
+    a = jax.jit(lambda p_: problem.control.stage_controls(p_, problem.grid))(p)
     step = integ.step_function(problem)
-    Fq_ref, Fa_ref = jax.vmap(jax.jacfwd(step, argnums=(0, 1)))(states[:-1], a)
+    Fq_ref, Fa_ref = jax.jit(jax.vmap(jax.jacfwd(step, argnums=(0, 1))))(states[:-1], a)
     scale = max(np.max(np.abs(Fq_ref)), np.max(np.abs(Fa_ref)))
+    # Compiled (one program per mode and case), not evaluated one operation at a time.
+    step_jacobians = eqx.filter_jit(
+        lambda integ_, s, a_, z: integ_.step_jacobians(problem, s, a_, z)
+    )
     for mode in ("fwd", "rev"):
         for given in (stages, None):
-            Fq, Fa = trajrep.RK4(jacobian=mode).step_jacobians(problem, states, a, given)
+            Fq, Fa = step_jacobians(trajrep.RK4(jacobian=mode), states, a, given)
             assert np.max(np.abs(Fq - Fq_ref)) <= 1e-14 * scale
             assert np.max(np.abs(Fa - Fa_ref)) <= 1e-14 * scale
 

@@ -34,32 +34,47 @@ def penalised(problem, rho, rate=0.0):
 def test_objective_is_the_integrators_error():
     problem = penalised(circle_k1(30), 1e-2, 1e-3)
     p = problem.u0 + 0.1
-    e = trajrep.RK4().errors(problem, p)[0]
-    np.testing.assert_allclose(GaussNewton().objective(problem, p), e[0], rtol=1e-13)
+    e = jax.jit(lambda p_: trajrep.RK4().errors(problem, p_)[0])(p)
+    objective = jax.jit(lambda p_: GaussNewton().objective(problem, p_))(p)
+    np.testing.assert_allclose(objective, e[0], rtol=1e-13)
+
+
+@pytest.fixture(scope="module")
+def dense_least_squares():
+    """A penalised problem, a control off its optimum, and the dense pieces of one step
+    there: the residuals R, jacfwd's Jacobian J, the penalty's Hessian H, the mass matrix M
+    and the gradient g (one compiled program, shared by the four cases below)."""
+    problem = penalised(circle_k1(30), 1e-3, 1e-4)
+    p = problem.u0 + 0.2 * jnp.sin(problem.grid.ts)[:, None]
+
+    @jax.jit
+    def dense(p):
+        R = residuals(problem, p).ravel()
+        J = jax.jacfwd(lambda p_: residuals(problem, p_))(p).reshape(R.size, p.size)
+        grid, control = problem.grid, problem.control
+        pen = lambda q: problem.task.penalty(q.reshape(p.shape), control, grid)  # noqa: E731
+        H = jax.hessian(pen)(p.ravel())
+        M = jnp.diag(jnp.repeat(control.mass_diagonal(grid), p.shape[1]))
+        g = J.T @ R + jax.grad(pen)(p.ravel())
+        return J, H, M, g
+
+    return problem, p, dense(p)
 
 
 @pytest.mark.parametrize("linear_solver", ["cg", "riccati"])
 @pytest.mark.parametrize("mu", [0.0, 0.3])
-def test_one_step_is_the_dense_least_squares_solution(mu, linear_solver):
+def test_one_step_is_the_dense_least_squares_solution(mu, linear_solver, dense_least_squares):
     """(J^T J + H_P + mu M) delta = -g by CG or by the Riccati recursion equals the
     dense solve with jacfwd's Jacobian."""
-    problem = penalised(circle_k1(30), 1e-3, 1e-4)
-    p = problem.u0 + 0.2 * jnp.sin(problem.grid.ts)[:, None]
+    problem, p, (J, H, M, g) = dense_least_squares
     solver = GaussNewton(cg_max_iter=2000, linear_solver=linear_solver)
     if linear_solver == "cg":
         delta, pred, iters = jax.jit(lambda p_: solver.direction(problem, p_, mu, rtol=1e-15))(p)
         assert int(iters) > 5
     else:
         assert solver.uses_riccati(problem)
-        model = riccati_model(problem, solver.integrator, p)
+        model = jax.jit(lambda p_: riccati_model(problem, solver.integrator, p_))(p)
         delta, pred = jax.jit(lambda mo: solver.riccati_step(problem, mo, mu))(model)
-    R = residuals(problem, p).ravel()
-    J = jax.jacfwd(lambda p_: residuals(problem, p_))(p).reshape(R.size, p.size)
-    grid, control = problem.grid, problem.control
-    pen = lambda q: problem.task.penalty(q.reshape(p.shape), control, grid)  # noqa: E731
-    H = jax.hessian(pen)(p.ravel())
-    M = jnp.diag(jnp.repeat(control.mass_diagonal(grid), p.shape[1]))
-    g = J.T @ R + jax.grad(pen)(p.ravel())
     dense = -jnp.linalg.solve(J.T @ J + H + mu * M, g)
     if linear_solver == "riccati":
         np.testing.assert_allclose(model.grad.ravel(), g, rtol=1e-10, atol=1e-12)
@@ -99,7 +114,9 @@ def test_gauss_newton_rejects_a_vector_task_map():
 
 @pytest.fixture(scope="module")
 def sim1_regularised():
-    problem = penalised(trajrep.paper.simulation(1, 60).problem, 1e-2)
+    # N = 100 with rho = 1e-2: `trajrep solve 1 --method multiple-shooting --rho 1e-2` of
+    # tests/test_cli.py, so its multiple-shooting program (the "auto" one below) is shared.
+    problem = penalised(trajrep.paper.simulation(1, 100).problem, 1e-2)
     lm = trajrep.solve(problem, LevenbergMarquardt(max_steps=100))
     lbfgs = trajrep.solve(problem, OptaxMinimiser(max_steps=500))
     return problem, lm, lbfgs
@@ -145,10 +162,10 @@ def test_gauss_newton_vmaps_over_initial_controls():
 def test_penalty_blocks_are_the_dense_hessian_blocks():
     problem = penalised(circle_k1(10), 1e-2, 3e-3)
     p = problem.u0 + 0.3
-    diag, off = penalty_blocks(problem, p)
+    diag, off = jax.jit(lambda p_: penalty_blocks(problem, p_))(p)
     K, m = p.shape
     pen = lambda q: problem.task.penalty(q.reshape(p.shape), problem.control, problem.grid)  # noqa: E731
-    Hd = jax.hessian(pen)(p.ravel()).reshape(K, m, K, m)
+    Hd = jax.jit(jax.hessian(pen))(p.ravel()).reshape(K, m, K, m)
     for k in range(K):
         np.testing.assert_allclose(diag[k], Hd[k, :, k, :], rtol=1e-12, atol=1e-14)
     for k in range(K - 1):
@@ -171,8 +188,9 @@ def multiple_shooting(sim1_regularised):
     problem = sim1_regularised[0]
     solves = {
         h: trajrep.solve(problem, trajrep.MultipleShooting(hessian=h, max_steps=200))
-        for h in ["exact", "gauss-newton", "auto"]
+        for h in ["exact", "gauss-newton"]
     }
+    solves["auto"] = trajrep.solve(problem, trajrep.MultipleShooting())  # the default, "auto"
     return solves["exact"], solves["gauss-newton"], solves["auto"]
 
 

@@ -16,7 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import example, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 import trajrep
@@ -92,9 +92,16 @@ def random_problem(seed: int, n: int, m: int, vector: bool) -> trajrep.Problem:
     blank = SampledDesired(jnp.zeros((N + 1, n)))
     probe = trajrep.Problem(system, task_cls(blank), q0=q0, u0=u_star, horizon=T, num_steps=N)
     ys = _outputs(probe)
-    return trajrep.Problem(
+    problem = trajrep.Problem(
         system, task_cls(SampledDesired(ys)), q0=q0, u0=u0, horizon=T, num_steps=N
     )
+    # The small coefficients make a finite escape on [0, T] rare, not impossible: about 1 in
+    # 200 draws with n = 3 escapes, or nearly (seed 1998827, n, m = 3, 2: y_d is NaN; seed
+    # 73366: |y_d| reaches 3e155), where |y| stays below about 35 otherwise. Such a draw is not
+    # a problem these properties are about (central differences of e_T overflow): discard it.
+    bounded = [np.max(np.abs(np.asarray(y))) < 1e3 for y in (ys, _outputs(problem))]
+    assume(all(bounded))  # False for NaN too
+    return problem
 
 
 @eqx.filter_jit
@@ -113,7 +120,9 @@ def jacobian_and_fd(problem, v, h):
     return jv, (e_plus - e_minus) / (2 * h), jnp.sqrt(jnp.sum(lin.jacobian**2))
 
 
-dims = st.sampled_from([(2, 1), (2, 2), (3, 1), (3, 2)])
+# Two shapes, one and two inputs (each (n, m) is a compiled program of its own, several seconds
+# each for the θ-flow): the random coefficients, controls and γ vary within each.
+dims = st.sampled_from([(2, 1), (3, 2)])
 seeds = st.integers(0, 2**31 - 1)
 
 

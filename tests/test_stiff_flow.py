@@ -20,7 +20,7 @@ from trajrep._riccati import lq_factor, lq_solve, solve_lq
 
 jax.config.update("jax_enable_x64", True)
 
-N = 200
+N = 100
 
 
 IMPLICIT = dict(theta_solver=trajrep.RosenbrockW())
@@ -47,12 +47,13 @@ def test_factored_riccati_equals_the_one_shot_solve():
     A = rng.standard_normal((K + 1, m, m))
     H = jnp.asarray(A @ np.swapaxes(A, 1, 2) + np.eye(m))
     O = jnp.asarray(0.1 * rng.standard_normal((K, m, m)))
-    factor = lq_factor(F, P, Q, D, H, O)
+    # Under jax.jit: one program each, not one small compilation per operation.
+    factor = jax.jit(lq_factor)(F, P, Q, D, H, O)
     for _ in range(2):  # one factorisation, several right-hand sides
         g = jnp.asarray(rng.standard_normal((K + 1, m)))
         zeros = jnp.zeros((K + 1, r))
-        _, du, _ = solve_lq(F, P, Q, jnp.zeros((K, n)), D, zeros, H, O, g, jnp.zeros(n))
-        np.testing.assert_allclose(lq_solve(factor, g), du, rtol=1e-12, atol=1e-12)
+        _, du, _ = jax.jit(solve_lq)(F, P, Q, jnp.zeros((K, n)), D, zeros, H, O, g, jnp.zeros(n))
+        np.testing.assert_allclose(jax.jit(lq_solve)(factor, g), du, rtol=1e-12, atol=1e-12)
 
 
 def test_sim2_converges_on_the_decay_law(sim2):
@@ -74,9 +75,11 @@ def test_sim2_converges_on_the_decay_law(sim2):
     assert bool(cert.ok)
 
 
-@pytest.mark.parametrize("k", [1, 3])
-def test_tracking_ends_with_a_reason_and_a_certified_error(k):
-    sim = trajrep.paper.simulation(k, N)
+# Simulation 3's flow runs to the resolution limit of the grid: the 1 % certificate below
+# needs N = 200 there (at N = 100 the gap is 1.9 %); Simulation 1 meets it at N.
+@pytest.mark.parametrize("k, num_steps", [(1, N), (3, 200)])
+def test_tracking_ends_with_a_reason_and_a_certified_error(k, num_steps):
+    sim = trajrep.paper.simulation(k, num_steps)
     sol, cert = solve(sim.problem, sim.solver(**IMPLICIT))
     explicit, _ = solve(sim.problem, sim.solver(theta_solver=diffrax.Tsit5()))
     assert int(sol.status) in (trajrep.Status.SATURATED, trajrep.Status.UNRESOLVED), sol.message
@@ -110,17 +113,22 @@ def test_all_four_classes_converge_on_sim2(k, control, fixed):
 
 def test_car_lane_change_ends_with_a_precise_reason_and_exact_start_converges():
     problem, exact = lane_change(100)
-    sol = trajrep.solve(problem, trajrep.ThetaFlow(gamma=4.0, **IMPLICIT))
+    # The damping as an array (the default value, then a smaller one): one compiled solve
+    # serves both (a float would be a compile-time constant, a second program).
+    default = jnp.asarray(trajrep.ThetaFlow().damping)
+    implicit = trajrep.ThetaFlow(gamma=4.0, damping=default, **IMPLICIT)
+    sol = trajrep.solve(problem, implicit)
     # Either the target, or a named saturation rule on this ill-conditioned admissible task.
     assert int(sol.status) in (trajrep.Status.CONVERGED, trajrep.Status.SATURATED), sol.message
     assert float(sol.error_final[0]) <= 1e-5 * float(sol.error_initial[0])
     # With a smaller singularity-robust damping it reaches the target.
-    fine = trajrep.solve(problem, trajrep.ThetaFlow(gamma=4.0, damping=1e-10, **IMPLICIT))
+    small = jnp.asarray(1e-10)
+    fine = trajrep.solve(problem, trajrep.ThetaFlow(gamma=4.0, damping=small, **IMPLICIT))
     assert fine.status == trajrep.Status.CONVERGED, fine.message
     # A start at the exact solution (of the discrete problem) ends converged at once, with
     # the linearly implicit and with the paper's explicit θ integrator.
     for solver in (
-        trajrep.ThetaFlow(gamma=4.0, **IMPLICIT),
+        implicit,
         trajrep.ThetaFlow(4.0, diffrax.Tsit5()),
     ):
         at_exact = trajrep.solve(problem, solver, u0=exact)
@@ -148,7 +156,7 @@ def test_fixed_step_without_dtheta_is_refused():
 def test_batched_linearly_implicit_flow_equals_separate_solves():
     # Under vmap the kernels round differently (~1e-15); the adaptive θ-controller carries
     # that further than an explicit one does, but not past 1e-4.
-    sim = trajrep.paper.simulation(3, 60)
+    sim = trajrep.paper.simulation(3, N)
     solver = sim.solver(**IMPLICIT)
     u0 = jnp.stack([sim.problem.u0, 1.1 * sim.problem.u0])
     sols = trajrep.solve_batch(sim.problem, solver, u0=u0)

@@ -102,8 +102,9 @@ def test_natural_form_gives_the_reference_theta_step(name):
 
         return jax.jit(f)
 
+    natural_step, reference_step = step(natural), step(reference)  # each compiled once
     for p in (reference.u0, perturbed(reference)):
-        for got, want in zip(step(natural)(p), step(reference)(p), strict=True):
+        for got, want in zip(natural_step(p), reference_step(p), strict=True):
             assert rel(got, want) <= 1e-12
 
 
@@ -180,7 +181,9 @@ def test_entrywise_field_equals_the_array_formula(system, dtype):
     assert got.dtype == want.dtype
     np.testing.assert_allclose(got, want, rtol=tol, atol=tol)
     J = jax.jit(jax.vmap(jax.jacrev(lambda q_, u_: entrywise(system, q_, u_), argnums=(0, 1))))
-    J_ref = jax.vmap(jax.jacfwd(lambda q_, u_: array_formula(system, q_, u_), argnums=(0, 1)))
+    J_ref = jax.jit(
+        jax.vmap(jax.jacfwd(lambda q_, u_: array_formula(system, q_, u_), argnums=(0, 1)))
+    )
     for a, b in zip(J(q, u), J_ref(q, u), strict=True):
         np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
 
@@ -188,7 +191,7 @@ def test_entrywise_field_equals_the_array_formula(system, dtype):
         return jnp.sum(jax.vmap(lambda q_, u_: field(s, q_, u_))(q, u) ** 2)
 
     g = eqx.filter_jit(eqx.filter_grad(lambda s: loss(s, entrywise)))(system)
-    g_ref = eqx.filter_grad(lambda s: loss(s, array_formula))(system)
+    g_ref = eqx.filter_jit(eqx.filter_grad(lambda s: loss(s, array_formula)))(system)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref), strict=True):
         np.testing.assert_allclose(a, b, rtol=tol, atol=tol * max(1.0, float(jnp.max(jnp.abs(b)))))
 
