@@ -32,7 +32,8 @@ step is a descent step large against ``theta``; the monotone
 (Fiacco-McCormick) barrier update ``mu <- max(tol / 10, min(0.2 mu, mu^1.5))``
 once the barrier problem is solved to ``10 mu``. When no trial point passes,
 an LM damping on the controls grows (instead of IPOPT's restoration phase); if
-it grows past ``max_damping`` with the constraints still violated, the solve
+it grows past ``max_damping`` with the constraints still violated, or the elastic
+goal's problem is solved at the smallest barrier with the goal missed, the solve
 ends :attr:`~trajrep.Status.INFEASIBLE`. The control is then reported from a
 rollout, as for every iterative method.
 """
@@ -572,11 +573,17 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         converged = good & (error <= self.tol)
         stuck = damping > self.max_damping * state.scale
         # Infeasible: stuck while violating the constraints, or the elastic problem solved
-        # with the goal missed (its multipliers reached the penalty).
-        infeasible = stuck & (jnp.maximum(kkt_own.feasibility, goal_miss) > jnp.sqrt(self.tol))
-        infeasible = infeasible | (
-            good & (mu <= self.tol / 10.0) & (kkt_own.error() <= self.tol) & (goal_miss > self.tol)
-        )
+        # with the goal missed (its multipliers reached the penalty; a goal the penalty can
+        # reach has h -> 0 with mu). Solved means: the barrier problem solved to 10 mu on
+        # the update to the smallest barrier, or at the smallest barrier to sqrt(tol). Not
+        # to tol: with many bounds active z / sigma ~ 1 / mu, and the KKT error at the
+        # smallest mu stalls above tol, by how much depends on the machine's floating-point
+        # kernels; a goal missed by more than sqrt(tol) is no rounding matter.
+        loose = jnp.sqrt(self.tol)
+        missed = ~hard & (goal_miss > loose)
+        infeasible = stuck & (jnp.maximum(kkt_own.feasibility, goal_miss) > loose)
+        infeasible = infeasible | (missed & update & (mu_n <= mu_min))
+        infeasible = infeasible | (missed & good & (mu <= mu_min) & (kkt_own.error() <= loose))
         reason = jnp.select(
             [converged, ~jnp.isfinite(f_n), infeasible, stuck],
             [StopReason.KKT, StopReason.NONFINITE, StopReason.INFEASIBLE, StopReason.DAMPING],
