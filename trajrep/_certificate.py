@@ -52,6 +52,9 @@ class Certificate(eqx.Module):
         return super().__repr__()
 
 
+# One compiled program per problem structure and options (op by op, a first call compiles
+# and dispatches every operation around diffrax's solve separately).
+@eqx.filter_jit
 def certify(
     problem: Problem,
     p: Array,
