@@ -1,16 +1,35 @@
 """Root pytest configuration: the notebooks run at a small size under the test suite, every
-process of a test run shares one compilation cache, and the longest files start first."""
+process of a test run shares one XLA configuration and one compilation cache, and the longest
+files start first."""
 
 import os
+import subprocess
+import sys
 import tempfile
 
 # nbmake starts kernels that inherit this environment; humans get the notebooks' default.
 os.environ.setdefault("TRAJREP_NB_SAMPLES", "100")
-# One XLA configuration for every process of the run: the CLI runs and the notebook kernels
-# (applications) keep XLA's default flags like the test processes, so that a program one of
-# them compiled is found in the shared cache by the others. tests/test_app.py checks the
-# applications' own XLA setup in processes of its own.
-os.environ.setdefault("XLA_FLAGS", "")
+
+# XLA:CPU's legacy (non-MLIR) fusion emitters: they compile trajrep's programs about a third
+# faster than XLA's default emitters, and a test run is mostly compilation. The library and
+# the applications leave XLA's defaults alone; this is the test run's choice, as a set
+# XLA_FLAGS (any value, empty included) is the user's.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _xla_accepts(flags: str) -> bool:
+    # XLA aborts the process on a flag it does not know (a newer jaxlib may drop this one).
+    probe = [sys.executable, "-c", "import jax; jax.devices()"]
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    return subprocess.run(probe, env=env, capture_output=True).returncode == 0
+
+
+# One XLA configuration for every process of the run (the xdist workers, the CLI runs and the
+# notebook kernels inherit it), so that a program one of them compiled is found in the shared
+# cache by the others. tests/test_app.py checks the applications' own XLA setup in processes
+# of its own.
+if "XLA_FLAGS" not in os.environ:
+    os.environ["XLA_FLAGS"] = TEST_XLA_FLAGS if _xla_accepts(TEST_XLA_FLAGS) else ""
 
 
 def pytest_configure(config):
@@ -25,36 +44,36 @@ def pytest_configure(config):
 # first, so that both workers finish together, not one of them with a long file at the end.
 # Files not listed (new ones) count as UNLISTED_S. Only the order depends on these numbers.
 FILE_SECONDS = {
-    "tests/test_grad.py": 120,
-    "tests/test_cli.py": 110,
-    "tests/test_stiff_flow.py": 85,
-    "tests/test_interior_point.py": 80,
-    "tests/test_integrate.py": 80,
-    "notebooks/05_methods.ipynb": 60,
-    "tests/test_batch.py": 55,
-    "tests/test_methods.py": 55,
-    "tests/test_flow.py": 45,
+    "tests/test_grad.py": 185,
+    "tests/test_cli.py": 185,
+    "tests/test_stiff_flow.py": 120,
+    "tests/test_integrate.py": 110,
+    "tests/test_batch.py": 80,
+    "notebooks/04_codesign.ipynb": 80,
+    "tests/test_methods.py": 75,
+    "notebooks/05_methods.ipynb": 75,
+    "tests/test_flow.py": 55,
+    "tests/test_interior_point.py": 50,
+    "tests/test_app.py": 50,
+    "tests/test_properties.py": 45,
+    "tests/test_validation.py": 45,
+    "notebooks/06_constraints.ipynb": 35,
+    "tests/test_protocol.py": 35,
     "tests/test_system_speed.py": 35,
-    "tests/test_properties.py": 35,
-    "notebooks/04_codesign.ipynb": 35,
-    "tests/test_protocol.py": 32,
-    "tests/test_validation.py": 32,
-    "tests/test_baseline.py": 27,
-    "tests/test_app.py": 25,
-    "tests/test_checks.py": 20,
-    "notebooks/06_constraints.ipynb": 16,
-    "tests/test_plan_cli.py": 15,
-    "notebooks/01_paper_simulations.ipynb": 14,
-    "notebooks/02_custom_system.ipynb": 12,
-    "tests/test_ecsa.py": 11,
-    "tests/test_riccati.py": 11,
-    "notebooks/03_computation_classes.ipynb": 11,
+    "tests/test_baseline.py": 30,
+    "notebooks/01_paper_simulations.ipynb": 30,
+    "tests/test_plan_cli.py": 25,
+    "notebooks/03_computation_classes.ipynb": 25,
+    "tests/test_checks.py": 25,
+    "notebooks/02_custom_system.ipynb": 20,
+    "tests/test_riccati.py": 15,
+    "tests/test_float32.py": 15,
     "tests/test_io.py": 10,
-    "tests/test_float32.py": 9,
+    "tests/test_ecsa.py": 10,
+    "tests/test_certificate.py": 10,
     "tests/test_plot.py": 8,
-    "tests/test_planning_problems.py": 7,
-    "tests/test_certificate.py": 5,
-    "tests/test_constraints.py": 5,
+    "tests/test_planning_problems.py": 5,
+    "tests/test_constraints.py": 4,
     "tests/test_jacobian.py": 2,
 }
 UNLISTED_S = 30
