@@ -10,10 +10,10 @@ import tempfile
 # nbmake starts kernels that inherit this environment; humans get the notebooks' default.
 os.environ.setdefault("TRAJREP_NB_SAMPLES", "100")
 
-# XLA:CPU's legacy (non-MLIR) fusion emitters: they compile trajrep's programs about a third
-# faster than XLA's default emitters, and a test run is mostly compilation. The library and
-# the applications leave XLA's defaults alone; this is the test run's choice, as a set
-# XLA_FLAGS (any value, empty included) is the user's.
+# XLA:CPU's legacy (non-MLIR) fusion emitters: they compile trajrep's programs faster than
+# XLA's default emitters, and a test run is mostly compilation. The library and the
+# applications leave XLA's defaults alone; this is the test run's choice, as a set XLA_FLAGS
+# (any value, empty included) is the user's.
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 
 
