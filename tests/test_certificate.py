@@ -44,3 +44,17 @@ def test_certificate_tolerance_is_respected():
     assert float(cert.relative_gap) > 0
     assert not bool(cert.ok)
     assert bool(certify(problem, problem.u0).ok)
+
+
+def test_reintegration_matches_one_adaptive_solve_and_holds_no_host_callback():
+    # Interval by interval (the certificate) and one adaptive solve over [0, T] that steps to
+    # the kinks (DiffraxIntegrator): two routes to the same states, both at rtol 1e-10. The
+    # certificate's program holds no host callback, the one thing that keeps a program out
+    # of JAX's persistent compilation cache.
+    problem = trajrep.paper.simulation(2, 50).problem
+    t = problem.grid.ts[:, None]
+    p = problem.u0 + 0.3 * jnp.sin(7.0 * t) * jnp.array([1.0, -0.5])
+    cert = certify(problem, p)
+    one = trajrep.DiffraxIntegrator(solver=diffrax.Tsit5(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(cert.error_certified, one.tracking_errors(problem, p)[0], rtol=1e-8)
+    assert "callback" not in certify.lower(problem, p).as_text()

@@ -5,18 +5,27 @@ A control can exploit that grid (for instance by alternating in sign from
 sample to sample, which the RK4 stage averages hide) and reach a discrete error
 far below what the same control achieves on the true system (1). The
 certificate re-integrates the control with an adaptive diffrax solver at tight
-tolerances, stepping exactly to the control's kinks (its jump times), and
-recomputes the tracking part of the task map (6) from those states.
+tolerances and recomputes the tracking part of the task map (6) from those
+states.
+
+The re-integration is one adaptive solve per sample interval, each in the
+interval's own unit time: the sampled control's kinks are the interval ends,
+so no solve steps across one, and every time diffrax checks (the interval, the
+saved time) is a constant of the program. One solve over ``[0, T]`` would need
+the saved times and the kinks as traced arrays, diffrax checks those by
+runtime errors (host callbacks), and JAX's persistent compilation cache never
+stores a program that holds one.
 """
 
 from __future__ import annotations
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ._integrate import RK4, AbstractIntegrator, DiffraxIntegrator
+from ._integrate import RK4, AbstractIntegrator
 from ._problem import Problem
 
 
@@ -52,6 +61,44 @@ class Certificate(eqx.Module):
         return super().__repr__()
 
 
+class _IntervalByInterval(AbstractIntegrator):
+    """Tsit5 under a PID controller, one ``diffeqsolve`` per sample interval ``[t_k, t_k+1]``
+    (integrated in ``s = (t - t_k) / h`` on ``[0, 1]``); ``max_steps`` is per interval."""
+
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+
+    def rollout(self, problem, p):
+        system, control, grid = problem.system, problem.control, problem.grid
+        h = grid.step
+        controller = diffrax.PIDController(rtol=self.rtol, atol=self.atol)
+
+        def interval(q, t_k):
+            def field(s, q, args):
+                return h * system.vector_field(q, control.evaluate(p, t_k + s * h, grid))
+
+            sol = diffrax.diffeqsolve(
+                diffrax.ODETerm(field),
+                diffrax.Tsit5(),
+                t0=0.0,
+                t1=1.0,
+                dt0=None,  # diffrax's initial step selection
+                y0=q,
+                saveat=diffrax.SaveAt(t1=True),
+                stepsize_controller=controller,
+                max_steps=self.max_steps,
+                throw=False,
+            )
+            q_next = sol.ys[-1]
+            return q_next, (q_next, sol.result == diffrax.RESULTS.successful)
+
+        _, (qs, ok) = jax.lax.scan(interval, problem.q0, grid.ts[:-1])
+        states = jnp.concatenate([problem.q0[None], qs])
+        # A failed interval (step budget, dt underflow) must not pass for a good rollout.
+        return jnp.where(jnp.all(ok), states, jnp.nan)
+
+
 # One compiled program per problem structure and options (op by op, a first call compiles
 # and dispatches every operation around diffrax's solve separately).
 @eqx.filter_jit
@@ -63,13 +110,13 @@ def certify(
     atol: float = 1e-12,
     tolerance: float = 1e-3,
     integrator: AbstractIntegrator | None = None,
-    max_steps: int = 1 << 18,
+    max_steps: int = 4096,
 ) -> Certificate:
     """Check the tracking error of the control ``p`` against an accurate re-integration.
 
     The states of (1) are recomputed with ``diffrax.Tsit5`` under a PID
-    controller at ``rtol``/``atol`` with the control's kinks declared as jump
-    times (:class:`~trajrep.DiffraxIntegrator`), saved at the grid nodes; the
+    controller at ``rtol``/``atol``, one solve per sample interval (the
+    control's kinks are the interval ends), at the grid nodes; the
     tracking error (the trapezoid sum of (6) over those nodes, the same
     quadrature the solver uses) is compared with the solver's RK4 one. Both
     sides use the same quadrature on purpose: what is certified is the state
@@ -81,13 +128,13 @@ def certify(
         rtol, atol: tolerances of the accurate re-integration.
         tolerance: the largest relative gap that counts as ``ok``.
         integrator: the solver's integrator (default :class:`~trajrep.RK4`).
-        max_steps: step budget of the accurate re-integration.
+        max_steps: step budget of the accurate re-integration, per sample interval.
 
     Returns:
         A :class:`Certificate`. Traceable (``jax.jit``/``jax.vmap``).
     """
     integrator = RK4() if integrator is None else integrator
-    accurate = DiffraxIntegrator(solver=diffrax.Tsit5(), rtol=rtol, atol=atol, max_steps=max_steps)
+    accurate = _IntervalByInterval(rtol=rtol, atol=atol, max_steps=max_steps)
     e_solver, _ = integrator.tracking_errors(problem, p)
     e_true, _ = accurate.tracking_errors(problem, p)
     a, b = jnp.sum(e_solver), jnp.sum(e_true)
