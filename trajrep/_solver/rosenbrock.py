@@ -138,6 +138,9 @@ class FlowModel(eqx.Module):
         gamma: the decay rate γ of (11).
         c_eps: ``ε² / Σ e_T``, the singularity-robust damping per unit error.
         integrator: the RK4 rollout with its structured adjoint.
+        grid_substeps: RK4 steps per grid interval of the grid check's re-integration.
+        grid_check_every: the grid check's period in accepted steps (``None``: no check
+            along the flow).
 
     The methods a θ-step calls are jitted functions: diffrax traces a step several
     times, and a nested ``jit`` is traced once and reused (XLA inlines it).
@@ -147,6 +150,8 @@ class FlowModel(eqx.Module):
     gamma: Array
     c_eps: Array
     integrator: RK4 = RK4()
+    grid_substeps: int = eqx.field(static=True, default=4)
+    grid_check_every: int | None = eqx.field(static=True, default=None)
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -182,27 +187,57 @@ class FlowModel(eqx.Module):
         lin = linearise(self.problem, self.integrator, x.reshape(self.shape))
         return self.direction(lin.errors, lin.jacobian)
 
+    @eqx.filter_jit
+    def grid_gap(self, x: Array) -> Array:
+        """``|Σ e_fine - Σ e_T| / Σ e_fine``: how far the discrete tracking error is from a
+        re-integration on a grid ``grid_substeps`` times finer (:func:`fine_tracking_error`)."""
+        p = x.reshape(self.shape)
+        e_grid = jnp.sum(self.integrator.tracking_errors(self.problem, p)[0])
+        e_fine = fine_tracking_error(self.problem, p, self.grid_substeps)
+        return jnp.abs(e_fine - e_grid) / jnp.maximum(jnp.abs(e_fine), jnp.finfo(x.dtype).tiny)
+
+    @eqx.filter_jit
+    def end_of_step(self, x1: Array, n1: Array) -> tuple[Array, Array]:
+        """``(e_T, gap)`` at a step's end ``x1``, the ``n1``-th accepted step if accepted:
+        the errors the stop rules and the history read, and the grid gap when the check
+        is due (0 otherwise)."""
+        errors = self.integrator.errors(self.problem, x1.reshape(self.shape))[0]
+        zero = jnp.zeros((), x1.dtype)
+        if self.grid_check_every is None:
+            return errors, zero
+        due = n1.astype(jnp.int32) % self.grid_check_every == 0
+        return errors, jax.lax.cond(due, lambda: self.grid_gap(x1), lambda: zero)
+
     def _row_weights(self, c: Array) -> Array:
         # The weight of each output's residual rows in H_c: K1 one c for all, K2 c_i for row i.
         r = self.problem.system.output_dim
         return jnp.broadcast_to(c, (r,)) if c.shape[0] == 1 else c
 
     @eqx.filter_jit
-    def field_and_stiff_part(self, x: Array) -> tuple[Array, _StiffPart, Array, Array]:
-        """``(f(p), H_c, Σ e_T, ρ)`` at the start of a step, from one linearisation."""
+    def linearise(self, x: Array) -> tuple[Array, Array, tuple | None]:
+        """``(e_T, J, steps)`` at ``x``: one rollout and adjoint, plus (sampled control) the
+        states and step Jacobians ``(states, (Fq, Fa))`` that the LQ model is built from."""
         problem, integ = self.problem, self.integrator
         p = x.reshape(self.shape)
         if self.sampled:
-            e, J, states, (Fq, Fa) = integ.errors_jacobian_and_steps(problem, p)
-        else:
-            lin = linearise(problem, integ, p)
-            e, J = lin.errors, lin.jacobian
-        c, alpha, gram = self.coefficients(e, J)
-        f = -self.gamma * jnp.tensordot(c, alpha, axes=1).ravel()
+            e, J, states, steps = integ.errors_jacobian_and_steps(problem, p)
+            return e, J, (states, steps)
+        lin = linearise(problem, integ, p)
+        return lin.errors, lin.jacobian, None
+
+    @eqx.filter_jit
+    def stiff_part(
+        self, x: Array, e: Array, J: Array, steps: tuple | None
+    ) -> tuple[_StiffPart, Array, Array]:
+        """``(H_c, Σ e_T, ρ)`` at the start of a step, from its linearisation."""
+        problem, integ = self.problem, self.integrator
+        p = x.reshape(self.shape)
+        c, _, gram = self.coefficients(e, J)
         rho = jnp.sum(gram @ c) / jnp.sum(e)
         cpos = jnp.maximum(c, 0.0)
         row = self._row_weights(cpos)
         if self.sampled:
+            states, (Fq, Fa) = steps
             sw, _ = residual_weights(problem, states)
             D = output_jacobians(problem, states, sw)
             P, Q = problem.control.interval_jacobians(Fa)
@@ -218,10 +253,10 @@ class FlowModel(eqx.Module):
             dense = jnp.einsum("kri,r,krj->ij", JR, row, JR)
             dense = dense + jnp.sum(cpos) * jax.hessian(penalty)(x)
             part = _StiffPart(dense=dense, JR=JR.reshape(-1, JR.shape[-1]), row=row)
-        return f, part, jnp.sum(e), rho
+        return part, jnp.sum(e), rho
 
     @eqx.filter_jit
-    def factor(self, part: _StiffPart, mu: Array) -> LQFactor | tuple:
+    def factor(self, part: _StiffPart, mu: Array) -> LQFactor | Array:
         """Factor ``H_c + μ M`` (once per step)."""
         mass = self._mass()
         if self.sampled:
@@ -230,7 +265,8 @@ class FlowModel(eqx.Module):
             D = jnp.sqrt(part.row)[None, :, None] * part.D
             return lq_factor(part.F, part.P, part.Q, D, H, part.O)
         flat = jnp.broadcast_to(mass[:, None], self.shape).ravel()
-        return jax.scipy.linalg.cho_factor(part.dense + mu * jnp.diag(flat), lower=True)
+        # The lower factor alone (an array, as lax.cond carries it), not scipy's (c, lower).
+        return jax.scipy.linalg.cho_factor(part.dense + mu * jnp.diag(flat), lower=True)[0]
 
     @eqx.filter_jit
     def solve(self, part: _StiffPart, factor, rhs: Array) -> Array:
@@ -240,7 +276,7 @@ class FlowModel(eqx.Module):
             g = -(mass[:, None] * rhs.reshape(self.shape)) / self.gamma
             return lq_solve(factor, g).ravel()
         flat = jnp.broadcast_to(mass[:, None], self.shape).ravel()
-        return jax.scipy.linalg.cho_solve(factor, flat * rhs / self.gamma)
+        return jax.scipy.linalg.cho_solve((factor, True), flat * rhs / self.gamma)
 
     @eqx.filter_jit
     def output_change(self, part: _StiffPart, dx: Array) -> Array:
@@ -307,20 +343,32 @@ class RosenbrockW(diffrax.AbstractAdaptiveSolver):
         tab, model = self.tableau, self.model
         h = t1 - t0
         x0 = y0["p"]
-        f0, part, e0, rho0 = model.field_and_stiff_part(x0)
-        factor = model.factor(part, 1.0 / (h * tab.gamma * model.gamma))
         s = len(tab.m)
-        U = jnp.zeros((s, x0.shape[0]), x0.dtype).at[0].set(model.solve(part, factor, f0))
-        if s > 1:
-            # Stages 2..s in a loop: one copy of the rollout, adjoint and LQ sweep in the
-            # compiled program instead of s - 1 (compile time; the run time is the same).
-            A, C = _strict_lower(tab.a, s), _strict_lower(tab.c, s)
+        mu = 1.0 / (h * tab.gamma * model.gamma)
+        A, C = _strict_lower(tab.a, s), _strict_lower(tab.c, s)
 
-            def stage(i, U):
-                fi = model.field(x0 + A[i] @ U)
-                return U.at[i].set(model.solve(part, factor, fi + (C[i] / h) @ U))
+        def freeze(lin):
+            # Stage 1's linearisation gives the step its W (H_c), factored once.
+            part, e0, rho0 = model.stiff_part(x0, *lin)
+            return part, model.factor(part, mu), e0, rho0
 
-            U = jax.lax.fori_loop(1, s, stage, U)
+        # All s stages in one loop, stage 1 freezing W on the way: one copy of the rollout,
+        # adjoint and LQ sweep in the compiled program instead of s (compile time; the
+        # run time is the same).
+        def stage(i, carry):
+            U, frozen = carry
+            lin = model.linearise(x0 + A[i] @ U)
+            frozen = jax.lax.cond(i == 0, lambda: freeze(lin), lambda: frozen)
+            part, factor = frozen[:2]
+            fi = model.direction(*lin[:2])
+            return U.at[i].set(model.solve(part, factor, fi + (C[i] / h) @ U)), frozen
+
+        U = jnp.zeros((s, x0.shape[0]), x0.dtype)
+        placeholder = jax.tree_util.tree_map(
+            lambda a: jnp.zeros(a.shape, a.dtype),
+            jax.eval_shape(lambda: freeze(model.linearise(x0))),
+        )
+        U, (part, _, e0, rho0) = jax.lax.fori_loop(0, s, stage, (U, placeholder))
         U = list(U)
         x1 = x0 + sum(mi * Ui for mi, Ui in zip(tab.m, U, strict=True))
         zero = jnp.zeros((), x1.dtype)
@@ -330,8 +378,14 @@ class RosenbrockW(diffrax.AbstractAdaptiveSolver):
             err = sum((mi - mh) * Ui for mi, mh, Ui in zip(tab.m, tab.m_hat, U, strict=True))
             # |J_R δp| / |R|: the relative change of the residual the local error causes.
             err_out = model.output_change(part, err) / jnp.sqrt(2.0 * e0)
-        y1 = dict(p=x1, n=y0["n"] + 1.0, rho=rho0, e=e0, t0=t0 + zero, r=y0["r"])
-        y_err = dict(p=err, n=zero, rho=zero, e=zero, t0=zero, r=err_out)
+        n1 = y0["n"] + 1.0
+        # What the stop rules and the history read of the end point, computed once here
+        # (one copy in the compiled program; diffrax traces its event and saves twice).
+        errors1, gap1 = model.end_of_step(x1, n1)
+        y1 = dict(p=x1, n=n1, rho=rho0, e=e0, t0=t0 + zero, r=y0["r"], errors=errors1, gap=gap1)
+        y_err = dict(
+            p=err, n=zero, rho=zero, e=zero, t0=zero, r=err_out, errors=0.0 * errors1, gap=zero
+        )
         return y1, y_err, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
@@ -358,16 +412,16 @@ def fine_tracking_error(problem: Problem, p: Array, substeps: int) -> Array:
     tm = 0.5 * (tf[:-1] + tf[1:])
     uf = jax.vmap(lambda t: control.evaluate(p, t, grid))(tf)
     um = jax.vmap(lambda t: control.evaluate(p, t, grid))(tm)
-    a = jnp.stack([uf[:-1], um, uf[1:]], axis=1).reshape(N, S, 3, -1)
-    # One RK4 step of length h / S: the same step on a grid S times finer.
+    a = jnp.stack([uf[:-1], um, uf[1:]], axis=1)  # (N S, 3, m)
+    # One RK4 step of length h / S: the same step on a grid S times finer, one scan over
+    # all N S of them (one copy of the step in the program, not S), sampled every S-th.
     step = RK4().step_function(eqx.tree_at(lambda pr: pr.grid.horizon, problem, grid.horizon / S))
 
-    def interval(q, ak):
-        for j in range(S):
-            q = step(q, ak[j])
+    def substep(q, ak):
+        q = step(q, ak)
         return q, q
 
-    _, qs = jax.lax.scan(interval, problem.q0, a)
-    states = jnp.concatenate([problem.q0[None], qs], axis=0)
+    _, qs = jax.lax.scan(substep, problem.q0, a)
+    states = jnp.concatenate([problem.q0[None], qs[S - 1 :: S]], axis=0)
     ys = jax.vmap(system.output)(states)
     return jnp.sum(task.errors(grid.ts, grid.trapezoid_weights, ys))

@@ -69,7 +69,7 @@ from .._jacobian import Linearisation, linearise, pseudo_inverse
 from .._problem import Problem
 from .._solution import Solution, StopReason, build_solution
 from ._base import AbstractSolver
-from .rosenbrock import FlowModel, RosenbrockW, fine_tracking_error, output_error_norm
+from .rosenbrock import FlowModel, RosenbrockW, output_error_norm
 
 _SOLVER = "a diffrax solver (e.g. trajrep.RosenbrockW() or diffrax.Tsit5())"
 
@@ -424,7 +424,15 @@ class ThetaFlow(AbstractSolver):
         done0 = e0 <= target  # e.g. a start at the exact solution: no step to take
         c_eps = self._eps2_per_error(lin0)
         c_eps = jnp.where(jnp.isfinite(c_eps), c_eps, 0.0)
-        model = FlowModel(problem, gamma, c_eps, integ)
+        checking = self.grid_tolerance is not None and self.stop_rules
+        model = FlowModel(
+            problem,
+            gamma,
+            c_eps,
+            integ,
+            grid_substeps=self.grid_substeps,
+            grid_check_every=self.grid_check_every if checking else None,
+        )
         solver = eqx.tree_at(
             lambda s: s.model, self.theta_solver, model, is_leaf=lambda x: x is None
         )
@@ -449,33 +457,31 @@ class ThetaFlow(AbstractSolver):
             ok = dth > 0
             return jnp.where(ok, jnp.log(y["e"] / e) / (rate_ref * jnp.where(ok, dth, 1.0)), 1.0)
 
-        def unresolved(p):
-            e_grid = jnp.sum(integ.tracking_errors(problem, p)[0])
-            e_fine = fine_tracking_error(problem, p, self.grid_substeps)
-            gap = jnp.abs(e_fine - e_grid) / jnp.maximum(jnp.abs(e_fine), jnp.finfo(dtype).tiny)
+        def unresolved(gap):
             # Half the tolerance: the gap grows between two checks, and the control
             # reported must still be resolved to grid_tolerance.
             return gap > 0.5 * self.grid_tolerance
 
+        # The stop rules and the history read the errors (and the grid gap) that the step
+        # computed at its end point: no rollout of their own.
         def stop(theta, y, args, **kwargs):
-            p = y["p"].reshape(shape)
-            e = jnp.sum(integ.errors(problem, p)[0])
+            e = jnp.sum(y["errors"])
             bad = ~jnp.isfinite(e) | (e > self.divergence * e0)
             saturated = (lag(theta, e) > law_tol) | (y["rho"] < self.saturation)
             saturated = saturated | (step_rate(theta, y, e) < step_floor_rate)
             out = bad | (e <= target) | saturated
-            if self.grid_tolerance is not None:
-                k = y["n"].astype(jnp.int32)
-                due = (k % self.grid_check_every == 0) & (k > 0)
-                out = out | jax.lax.cond(due, lambda: unresolved(p), lambda: jnp.asarray(False))
+            if checking:
+                out = out | unresolved(y["gap"])
             return out
 
         def field(theta, y, args):
             zero = jnp.zeros((), dtype)
-            return dict(p=model.field(y["p"]), n=zero, rho=zero, e=zero, t0=zero, r=zero)
+            errors = jnp.zeros_like(y["errors"])
+            f = model.field(y["p"])
+            return dict(p=f, n=zero, rho=zero, e=zero, t0=zero, r=zero, errors=errors, gap=zero)
 
         def save(theta, y, args):
-            return integ.errors(problem, y["p"].reshape(shape))[0]
+            return y["errors"]
 
         theta_max = self._horizon()
         if fixed:
@@ -492,7 +498,7 @@ class ThetaFlow(AbstractSolver):
             )
             dt0 = 0.05 / self.gamma
         zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
-        y0 = dict(p=p0.ravel(), n=zero, rho=one, e=e0, t0=zero, r=one)
+        y0 = dict(p=p0.ravel(), n=zero, rho=one, e=e0, t0=zero, r=one, errors=lin0.errors, gap=zero)
 
         def integrate():
             # t0, t1 and dt0 stay Python numbers where they can: with traced ones diffrax
@@ -523,7 +529,10 @@ class ThetaFlow(AbstractSolver):
         e = jnp.sum(lin.errors)
         rho = jnp.where(done0, 1.0, model.realised_rate(lin.errors, lin.jacobian))
         finite = jnp.isfinite(e) & jnp.all(jnp.isfinite(p)) & jnp.isfinite(rho)
-        grid_bad = jnp.asarray(False) if self.grid_tolerance is None else unresolved(p)
+        if self.grid_tolerance is None:
+            grid_bad = jnp.asarray(False)
+        else:
+            grid_bad = unresolved(model.grid_gap(p.ravel()))
         grid_bad = grid_bad & ~done0 & self.stop_rules
         rate_low = (rho < self.saturation) | (y_last["rho"] < self.saturation)
         step_low = jnp.where(done0, False, step_rate(theta_end, y_last, e) < step_floor_rate)
