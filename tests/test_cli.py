@@ -53,6 +53,18 @@ def trajrep_cli(*args, env=None, timeout=180):
     )
 
 
+def trajrep_main(capsys, *args):
+    """``cli.main(ARGS)`` in this process, as a finished process (exit status, stdout, stderr):
+    what a fresh process adds (imports, the process setup) is tested by the runs above."""
+    capsys.readouterr()
+    try:
+        status = cli.main(list(args))
+    except SystemExit as exc:
+        status = exc.code
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(list(args), status, out, err)
+
+
 def one_line_error(proc, *words):
     """``proc`` failed with status 2 and one line on stderr naming ``words``, no traceback."""
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
@@ -218,10 +230,10 @@ def test_decay_rate_fits_the_exponential_stretch():
         (["--rho", "1"], ["--rho", "control_penalty applies to the scalar task map K1"]),
     ],
 )
-def test_a_method_or_penalty_that_does_not_apply_is_a_usage_error(args, words):
+def test_a_method_or_penalty_that_does_not_apply_is_a_usage_error(args, words, capsys):
     # trajrep's input checks (before tracing) reject K1-only methods and the penalty on K2:
     # one line on stderr and exit status 2, not a traceback and status 1.
-    proc = trajrep_cli("solve", "--simulation", "2", *args, "--samples", "20", "--quiet")
+    proc = trajrep_main(capsys, "solve", "--simulation", "2", *args, "--samples", "20", "--quiet")
     one_line_error(proc, "Simulation 2", *words)
 
 
@@ -244,8 +256,8 @@ def test_k1_only_marks_agree_with_the_solvers_checks(monkeypatch):
     assert "gauss-newton, lm, multiple-shooting minimise K1" in flat  # the --method help
 
 
-def test_gamma_range_and_a_robust_decay_rate():
-    proc = trajrep_cli("solve", "1", "--gamma", "1e300", "--samples", "20", "--quiet")
+def test_gamma_range_and_a_robust_decay_rate(capsys):
+    proc = trajrep_main(capsys, "solve", "1", "--gamma", "1e300", "--samples", "20", "--quiet")
     one_line_error(proc, "--gamma", "[1e-06, 1e+06]", "'1e300'")
     # decay_rate never raises: the θ-scale of γ = 1e300 (the SVD failure), overflow, non-finite.
     theta = np.linspace(0.0, 2.0, 41)
@@ -260,12 +272,12 @@ def test_gamma_range_and_a_robust_decay_rate():
     assert cli.decay_rate(theta, np.where(theta > 0.5, np.nan, e), 3.0) == pytest.approx(3.0)
 
 
-def test_a_diverged_solve_shows_no_result_and_exits_3(tmp_path):
+def test_a_diverged_solve_shows_no_result_and_exits_3(tmp_path, capsys):
     path = tmp_path / "diverged.json"
     # A penalty weight of 1e300 overflows the first θ-step: non-finite, whatever the adjoint.
     args = ["solve", "1", "--rho", "1e300", "--samples", "50", "--quiet", "--json"]
     args.append(str(path))
-    proc = trajrep_cli(*args)
+    proc = trajrep_main(capsys, *args)
     assert proc.returncode == 3, proc.stderr
     rec = json.loads(path.read_text())
     assert rec["status"] == "diverged" and rec["reason"] and "diverged" in rec["message"]
@@ -292,10 +304,10 @@ def test_exit_status_scheme():
     assert set(cli.EXIT_CODES) == {0, 1, 2, 3, 4}
 
 
-def test_a_result_that_fails_its_certificate_is_flagged_and_exits_4():
+def test_a_result_that_fails_its_certificate_is_flagged_and_exits_4(capsys):
     # L-BFGS on Simulation 2 at N = 20 converges on the RK4 grid to an error that the
     # accurate re-integration does not confirm.
-    proc = trajrep_cli("solve", "2", "--method", "lbfgs", "--samples", "20", "--quiet")
+    proc = trajrep_main(capsys, "solve", "2", "--method", "lbfgs", "--samples", "20", "--quiet")
     header, _, row, *notes = proc.stdout.splitlines()
     cells = dict(zip(re.split(r"\s{2,}", header), re.split(r"\s{2,}", row), strict=True))
     assert cells["status"] == "converged" and cells["stop"] == "gradient"
@@ -304,15 +316,16 @@ def test_a_result_that_fails_its_certificate_is_flagged_and_exits_4():
     assert any("certificate FAILED" in note for note in notes)
 
 
-def test_help_wraps_at_spaces_only_and_solve_takes_a_positional(tmp_path):
+def test_help_wraps_at_spaces_only_and_solve_takes_a_positional(capsys, monkeypatch):
     for columns in ("60", "100"):
-        proc = trajrep_cli("solve", "--help", env={"COLUMNS": columns})
+        monkeypatch.setenv("COLUMNS", columns)
+        proc = trajrep_main(capsys, "solve", "--help")
         assert proc.returncode == 0
         assert "multiple-shootinglifted" not in proc.stdout
         assert re.search(r"\n  multiple-shooting {2,}lifted", proc.stdout)
         assert not re.search(r"[A-Za-z]-\n", proc.stdout), proc.stdout  # no "gauss-" / "newton"
         assert "exit status:" in proc.stdout and "\n  3  " in proc.stdout
-    proc = trajrep_cli("solve", "2", "--simulation", "3", "--samples", "20", "--quiet")
+    proc = trajrep_main(capsys, "solve", "2", "--simulation", "3", "--samples", "20", "--quiet")
     one_line_error(proc, "--simulation", "conflicts")
 
 
