@@ -30,9 +30,12 @@ of ``p``; an RMS norm of ``p`` would let a constant absolute error lag the
 decay law as ``e_T -> 0``.
 
 The state ``y`` of the diffrax solve is a dict: the flattened control ``p``
-plus book-keeping that the stop rules read (the accepted-step counter, and
-``ρ``, ``Σ e_T`` and θ at the start of the last step); the book-keeping leaves
-carry no error.
+plus book-keeping that the stop rules and the saved history read (the
+accepted-step counter; ``ρ``, ``Σ e_T`` and θ at the start of the last step;
+``e_T`` and, when due, the grid check at its end); the book-keeping leaves
+carry no error. The step computes the end-point values once, so that the
+compiled program holds no rollout of the stop rules' or the saves' own (diffrax
+traces each of those twice, and XLA compiles every inlined copy).
 """
 
 from __future__ import annotations
