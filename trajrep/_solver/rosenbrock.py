@@ -387,7 +387,14 @@ class RosenbrockW(diffrax.AbstractAdaptiveSolver):
         errors1, gap1 = model.end_of_step(x1, n1)
         y1 = dict(p=x1, n=n1, rho=rho0, e=e0, t0=t0 + zero, r=y0["r"], errors=errors1, gap=gap1)
         y_err = dict(
-            p=err, n=zero, rho=zero, e=zero, t0=zero, r=err_out, errors=0.0 * errors1, gap=zero
+            p=err,
+            n=zero,
+            rho=zero,
+            e=zero,
+            t0=zero,
+            r=err_out,
+            errors=jnp.zeros_like(errors1),
+            gap=zero,
         )
         return y1, y_err, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
