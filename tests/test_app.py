@@ -7,9 +7,12 @@ import subprocess
 import sys
 import textwrap
 
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import trajrep
+from trajrep._exported import SUFFIX, ProgramStore
 
 SCRIPT = textwrap.dedent(
     """
@@ -91,3 +94,98 @@ def test_enable_compilation_cache_rejects_a_file(tmp_path):
     path.write_text("")
     with pytest.raises(ValueError, match="path must be a directory.*not_a_directory"):
         trajrep.enable_compilation_cache(path)
+
+
+# ------------------------------------------------------------- the stored programs
+
+TRACED: list[str] = []
+
+
+def counted_solve(problem, solver):
+    TRACED.append("solve")  # once per trace
+    return trajrep.solve(problem, solver)
+
+
+def affine(x, scale, *, shift):
+    TRACED.append("affine")
+    return {"y": scale * x + shift, "n": x.shape[0]}
+
+
+@pytest.fixture(scope="module")
+def small_flow():
+    sim = trajrep.paper.simulation(3, num_steps=20)
+    return sim.problem, sim.solver()
+
+
+def test_a_stored_solve_is_the_solve_and_is_loaded_without_tracing(tmp_path, small_flow):
+    problem, solver = small_flow
+    TRACED.clear()
+    stored = ProgramStore(tmp_path).call(counted_solve, problem, solver)
+    assert TRACED == ["solve"]
+    assert sorted(p.suffix for p in tmp_path.iterdir()) == [SUFFIX, ".out"]
+    # A new store on the same directory (as a new process has) loads it: no trace.
+    loaded = ProgramStore(tmp_path).call(counted_solve, problem, solver)
+    assert TRACED == ["solve"]
+    direct = trajrep.solve(problem, solver)
+    for sol in (stored, loaded):
+        assert type(sol) is trajrep.Solution and sol.progress_label == direct.progress_label
+        assert int(sol.status) == int(direct.status) and int(sol.reason) == int(direct.reason)
+        np.testing.assert_allclose(sol.control, direct.control, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(sol.error_history, direct.error_history, rtol=1e-12)
+
+
+def test_the_key_follows_shapes_dtypes_and_static_values(tmp_path):
+    store = ProgramStore(tmp_path)
+    x = jnp.ones(3)
+
+    def key(*args, **kwargs):
+        return store.key(affine, args, kwargs)
+
+    assert key(x, 2.0, shift=1.0) == key(jnp.zeros(3), 2.0, shift=1.0)  # values are inputs
+    others = [
+        key(jnp.ones(4), 2.0, shift=1.0),
+        key(jnp.ones(3, jnp.float32), 2.0, shift=1.0),
+        key(x, 3.0, shift=1.0),
+        key(x, 2.0, shift=0.5),
+        key(x, jnp.asarray(2.0), shift=1.0),
+    ]
+    assert len({key(x, 2.0, shift=1.0), *others}) == 6
+    # An argument without a stable text (printed with its address) is not stored: traced.
+    assert key(x, 2.0, shift=object()) is None
+
+
+def test_the_stored_call_falls_back_and_refuses_closures(tmp_path):
+    x = jnp.arange(3.0)
+    TRACED.clear()
+    out = ProgramStore(tmp_path).call(affine, x, 2.0, shift=1.0)
+    np.testing.assert_array_equal(out["y"], 2.0 * x + 1.0)
+    assert out["n"] == 3 and TRACED == ["affine"]
+    # A damaged file: exported again (traced once more), the same result.
+    for path in tmp_path.glob("*" + SUFFIX):
+        path.write_bytes(b"not a program")
+    again = ProgramStore(tmp_path).call(affine, x, 2.0, shift=1.0)
+    np.testing.assert_array_equal(again["y"], out["y"])
+    assert TRACED == ["affine", "affine"]
+    with pytest.raises(TypeError, match="fn must be a module-level function"):
+        ProgramStore(tmp_path).call(lambda v: affine(v, 2.0, shift=x), x)
+
+
+def test_the_key_is_the_same_in_another_process(tmp_path, small_flow):
+    # A key that changed from process to process would never be found again.
+    script = textwrap.dedent(
+        """
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import trajrep
+        from trajrep._exported import ProgramStore
+        sim = trajrep.paper.simulation(3, num_steps=20)
+        print(ProgramStore(".").key(trajrep.solve, (sim.problem, sim.solver()), {}))
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    problem, solver = small_flow
+    here = ProgramStore(tmp_path).key(trajrep.solve, (problem, solver), {})
+    assert here is not None and proc.stdout.split()[-1] == here

@@ -13,7 +13,9 @@ process-wide settings that a library must leave alone. At start-up they call
   (``RK4(adjoint="auto")`` picks it when the threshold is raised). It only works
   before JAX starts its backend, so it is the first thing the applications do;
 * switches on the persistent compilation cache (:func:`trajrep.enable_compilation_cache`),
-  unless ``TRAJREP_NO_CACHE`` is set or the application's ``--no-cache`` flag is given.
+  unless ``TRAJREP_NO_CACHE`` is set or the application's ``--no-cache`` flag is given,
+  and with it a store of exported programs in its ``exported/`` subdirectory
+  (:class:`trajrep._exported.ProgramStore`), which spares a second run the tracing.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import pathlib
 import jax
 
 from ._cache import cache_disabled_by_environment, enable_compilation_cache
+from ._exported import ProgramStore
 
 SMALL_LOOP_THRESHOLD = 1_000_000
 """Bytes per iteration below which XLA:CPU compiles a loop body into one function (the
@@ -42,6 +45,7 @@ class ApplicationSetup:
     xla_flags: str | None
     xla_flags_set_here: bool
     cache_dir: pathlib.Path | None
+    programs: ProgramStore | None = None
 
     def describe(self) -> str:
         if self.xla_flags_set_here:
@@ -51,6 +55,8 @@ class ApplicationSetup:
         else:
             flags = f"XLA_FLAGS from the environment ({self.xla_flags!r})"
         cache = f"compilation cache {self.cache_dir}" if self.cache_dir else "compilation cache off"
+        if self.programs is not None:
+            cache += f", exported programs {self.programs.directory}"
         return f"{flags}; {cache}"
 
 
@@ -77,7 +83,9 @@ def setup_application(*, cache: bool = True) -> ApplicationSetup:
     if "XLA_FLAGS" not in os.environ and not _backend_started():
         os.environ["XLA_FLAGS"] = SMALL_LOOP_FLAG
         set_here = True
-    directory = None
+    directory = programs = None
     if cache and not cache_disabled_by_environment():
         directory = enable_compilation_cache()
-    return ApplicationSetup(os.environ.get("XLA_FLAGS"), set_here, directory)
+        if ProgramStore.available():
+            programs = ProgramStore(directory / "exported")
+    return ApplicationSetup(os.environ.get("XLA_FLAGS"), set_here, directory, programs)

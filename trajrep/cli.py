@@ -54,6 +54,7 @@ import optax
 
 import trajrep
 from trajrep._app import ApplicationSetup, setup_application
+from trajrep._exported import ProgramStore
 from trajrep._problem import DEFAULT_NUM_STEPS
 from trajrep._solve import check_entry
 
@@ -456,13 +457,16 @@ def run(
     rho: float = 0.0,
     multistart: int = 1,
     seed: int = 0,
+    programs: ProgramStore | None = None,
 ) -> tuple[trajrep.paper.Simulation, trajrep.Solution, dict[str, Any]]:
     """Solve Simulation ``k`` twice (compile + solve, then solve) and time both.
 
     With ``rho > 0`` the task map gets the control penalty ``(rho/2)||u||^2``;
     with ``multistart > 1`` that many initial controls are solved as one batch
     and the best is kept. The final control is certified by an accurate
-    re-integration (:func:`trajrep.certify`), timed too (``certify_s``).
+    re-integration (:func:`trajrep.certify`), timed too (``certify_s``). With
+    ``programs`` (the application's store) the solve and the certificate run as exported
+    programs, traced in the first run only.
 
     Returns:
         ``(simulation, solution, record)``.
@@ -477,6 +481,8 @@ def run(
         if multistart > 1:
             best, _ = trajrep.multistart(sim.problem, solver, num_starts=multistart, seed=seed)
             return jax.block_until_ready(best)
+        if programs is not None:
+            return jax.block_until_ready(programs.call(trajrep.solve, sim.problem, solver))
         return jax.block_until_ready(trajrep.solve(sim.problem, solver))
 
     progress("compiling")
@@ -491,7 +497,11 @@ def run(
     second = time.perf_counter() - t0
     progress("certifying")
     t0 = time.perf_counter()
-    cert = jax.block_until_ready(trajrep.certify(sim.problem, sol.control))
+    if programs is not None:
+        cert = programs.call(trajrep.certify, sim.problem, sol.control)
+    else:
+        cert = trajrep.certify(sim.problem, sol.control)
+    cert = jax.block_until_ready(cert)
     certify_s = time.perf_counter() - t0
     rec = record(
         sim, sol, method, first_call_s=first, solve_s=second, cert=cert, certify_s=certify_s
@@ -811,8 +821,9 @@ def _table(rows: Sequence[tuple[str, str]]) -> str:
 EXIT_EPILOG = (
     "process setup: float64; XLA:CPU's small-loop threshold raised through XLA_FLAGS "
     "unless XLA_FLAGS is already set (set it, even empty, to keep your own); JAX's "
-    "persistent compilation cache in $TRAJREP_CACHE_DIR or ~/.cache/trajrep/jax, so a "
-    "second run skips compilation (off with --no-cache or TRAJREP_NO_CACHE=1).\n\n"
+    "persistent compilation cache in $TRAJREP_CACHE_DIR or ~/.cache/trajrep/jax, and the "
+    "solves' exported programs in its exported/ subdirectory, so a second run skips "
+    "compilation and tracing (both off with --no-cache or TRAJREP_NO_CACHE=1).\n\n"
     "exit status:\n" + _table([(str(code), text) for code, text in EXIT_CODES.items()])
 )
 
@@ -1269,11 +1280,26 @@ def _write(path: Path, text: str) -> None:
         raise UsageError(f"cannot write {str(path)!r}: {_one_line(exc)}") from None
 
 
+def _render(plot, sim, sol, certified, out: Path, k: int) -> tuple[list[str], float]:
+    """Simulation ``k``'s figures, written to ``out`` as PNG: their names and the seconds."""
+    import matplotlib.pyplot as plt
+
+    t0 = time.perf_counter()
+    names = []
+    for name, fig in plot.figures_for(sim, sol, certified=certified).items():
+        path = out / f"sim{k}_{name}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        names.append(path.name)
+    return names, time.perf_counter() - t0
+
+
 def _reproduce(args) -> int:
+    import concurrent.futures
+
     import matplotlib
 
     matplotlib.use("Agg")  # headless; before pyplot is imported through trajrep.plot
-    import matplotlib.pyplot as plt
 
     from . import plot
 
@@ -1285,7 +1311,14 @@ def _reproduce(args) -> int:
         raise UsageError(f"argument --out: cannot create {str(out)!r}: {_one_line(exc)}") from None
     records, written = [], []
     start = time.perf_counter()
-    with _progress_bar(3 * len(args.simulation), args.quiet) as bar:
+    # The figures are drawn by one thread of their own, while the next simulation solves:
+    # a compiled solve runs without Python's global lock, so on two cores the two overlap.
+    # Only that thread uses matplotlib.
+    with (
+        _progress_bar(3 * len(args.simulation), args.quiet) as bar,
+        concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="trajrep-figures") as pool,
+    ):
+        pending = []
         for k in args.simulation:
 
             def phase(name, k=k):
@@ -1293,18 +1326,14 @@ def _reproduce(args) -> int:
                 if name == "solving":
                     bar.update()
 
-            sim, sol, rec = run(k, method, args.samples, progress=phase)
+            sim, sol, rec = run(k, method, args.samples, progress=phase, programs=args.programs)
             bar.update()
-            bar.set_description(f"simulation {k}: plotting")
-            t0 = time.perf_counter()
-            rec["figures"] = []
             certified = rec.get("error_certified")
-            for name, fig in plot.figures_for(sim, sol, certified=certified).items():
-                path = out / f"sim{k}_{name}.png"
-                fig.savefig(path, dpi=100)
-                plt.close(fig)
-                rec["figures"].append(path.name)
-            _timings(args, rec, f", figures {_seconds(time.perf_counter() - t0)}")
+            pending.append((rec, pool.submit(_render, plot, sim, sol, certified, out, k)))
+        for rec, figures in pending:
+            bar.set_description(f"simulation {rec['simulation']}: plotting")
+            rec["figures"], seconds = figures.result()
+            _timings(args, rec, f", figures {_seconds(seconds)}")
             written += rec["figures"]
             records.append(rec)
             bar.update()
@@ -1341,6 +1370,7 @@ def _solve(args) -> int:
             rho=args.rho,
             multistart=args.multistart,
             seed=args.seed,
+            programs=args.programs,
         )
         bar.update()
     _timings(args, rec)
@@ -1479,6 +1509,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Float64 (the paper's errors fall by 10 decades), XLA:CPU's loop threshold unless
     # the user set XLA_FLAGS, the compilation cache unless opted out: trajrep._app.
     setup = setup_application(cache=not args.no_cache)
+    args.programs = setup.programs
     _startup(args, setup)
     try:
         command = {"reproduce": _reproduce, "solve": _solve, "plan": _plan}[args.command]
