@@ -16,7 +16,11 @@ time of the compiled program (median of ``--repeats`` calls). Configurations:
   no cache), so that its solve time compares with the baseline's like for like;
 * ``cold``: this trajrep with the applications' setup
   (:func:`trajrep._app.setup_application`) and an empty cache directory;
-* ``warm``: the same again, in a new process, on the cache the ``cold`` run wrote.
+* ``warm``: the same again, in a new process, on the cache the ``cold`` run wrote;
+* ``export`` and ``stored``: the ``trajrep`` command's path, the solve called through the
+  applications' store of exported programs (:class:`trajrep._exported.ProgramStore`):
+  ``export`` traces, exports and stores the program (on the cache ``warm`` used),
+  ``stored`` is a new process that loads it (no tracing of the solver).
 
 Processes of the three configurations run in alternation, ``--rounds`` times; the
 tables show medians.
@@ -54,7 +58,9 @@ EVENTS = {
 # ----------------------------------------------------------------------- child processes
 
 
-def _child_first_call(simulation: int, method: str, samples: int, repeats: int, setup: bool):
+def _child_first_call(
+    simulation: int, method: str, samples: int, repeats: int, setup: bool, stored: bool
+):
     t_start = time.perf_counter()
     import jax
 
@@ -65,10 +71,11 @@ def _child_first_call(simulation: int, method: str, samples: int, repeats: int, 
             events[EVENTS[name]] = events.get(EVENTS[name], 0.0) + seconds
 
     jax.monitoring.register_event_duration_secs_listener(listener)
+    programs = None
     if setup:
         from trajrep._app import setup_application
 
-        setup_application()
+        programs = setup_application().programs if stored else None
     else:
         jax.config.update("jax_enable_x64", True)
     import trajrep
@@ -85,16 +92,26 @@ def _child_first_call(simulation: int, method: str, samples: int, repeats: int, 
         solver = trajrep.GaussNewton()
     else:
         solver = trajrep.MultipleShooting()
+    if stored:
+        assert programs is not None, "no program store (is flatbuffers installed?)"
+
+        def solve():
+            return programs.call(trajrep.solve, sim.problem, solver)
+    else:
+
+        def solve():
+            return trajrep.solve(sim.problem, solver)
+
     import_s = time.perf_counter() - t_start
     before = dict(events)
     t0 = time.perf_counter()
-    sol = jax.block_until_ready(trajrep.solve(sim.problem, solver))
+    sol = jax.block_until_ready(solve())
     first_s = time.perf_counter() - t0
     first = {k: events.get(k, 0.0) - before.get(k, 0.0) for k in EVENTS.values()}
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        sol = jax.block_until_ready(trajrep.solve(sim.problem, solver))
+        sol = jax.block_until_ready(solve())
         times.append(time.perf_counter() - t0)
     out = dict(
         import_s=import_s,
@@ -177,7 +194,9 @@ def first_call_rows(
             continue
         child = ["--child-first-call", str(simulation), method, "--samples", str(samples),
                  "--repeats", str(repeats)]  # fmt: skip
-        runs: dict[str, list] = {"baseline": [], "library": [], "cold": [], "warm": []}
+        runs: dict[str, list] = {
+            "baseline": [], "library": [], "cold": [], "warm": [], "export": [], "stored": []
+        }  # fmt: skip
         for _ in range(rounds):
             with tempfile.TemporaryDirectory() as cache:
                 env = {"TRAJREP_CACHE_DIR": cache}
@@ -186,6 +205,8 @@ def first_call_rows(
                 runs["library"].append(_run([*child, "--no-setup"], {}, ROOT))
                 runs["cold"].append(_run(child, env, ROOT))
                 runs["warm"].append(_run(child, env, ROOT))
+                runs["export"].append(_run([*child, "--stored"], env, ROOT))
+                runs["stored"].append(_run([*child, "--stored"], env, ROOT))
         for config, results in runs.items():
             if not results:
                 continue
@@ -240,10 +261,13 @@ def main(argv=None) -> int:
     ap.add_argument("--child-first-call", nargs=2, metavar=("SIM", "METHOD"))
     ap.add_argument("--child-step-ratio", action="store_true")
     ap.add_argument("--no-setup", action="store_true")
+    ap.add_argument("--stored", action="store_true")
     args = ap.parse_args(argv)
     if args.child_first_call:
         sim, method = args.child_first_call
-        _child_first_call(int(sim), method, args.samples, args.repeats, not args.no_setup)
+        _child_first_call(
+            int(sim), method, args.samples, args.repeats, not args.no_setup, args.stored
+        )
         return 0
     if args.child_step_ratio:
         _child_step_ratio(args.samples, args.loops, max(args.repeats, 7))
