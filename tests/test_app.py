@@ -112,13 +112,15 @@ def affine(x, scale, *, shift):
 
 
 @pytest.fixture(scope="module")
-def small_flow():
+def small_problem():
+    # Gauss-Newton: a Solution like the θ-flow's, at a fraction of its compile time (the
+    # command's θ-flow runs through the store in tests/test_cli.py).
     sim = trajrep.paper.simulation(3, num_steps=20)
-    return sim.problem, sim.solver()
+    return sim.problem, trajrep.GaussNewton()
 
 
-def test_a_stored_solve_is_the_solve_and_is_loaded_without_tracing(tmp_path, small_flow):
-    problem, solver = small_flow
+def test_a_stored_solve_is_the_solve_and_is_loaded_without_tracing(tmp_path, small_problem):
+    problem, solver = small_problem
     TRACED.clear()
     stored = ProgramStore(tmp_path).call(counted_solve, problem, solver)
     assert TRACED == ["solve"]
@@ -170,7 +172,7 @@ def test_the_stored_call_falls_back_and_refuses_closures(tmp_path):
         ProgramStore(tmp_path).call(lambda v: affine(v, 2.0, shift=x), x)
 
 
-def test_the_key_is_the_same_in_another_process(tmp_path, small_flow):
+def test_the_key_is_the_same_in_another_process(tmp_path, small_problem):
     # A key that changed from process to process would never be found again.
     script = textwrap.dedent(
         """
@@ -179,13 +181,13 @@ def test_the_key_is_the_same_in_another_process(tmp_path, small_flow):
         import trajrep
         from trajrep._exported import ProgramStore
         sim = trajrep.paper.simulation(3, num_steps=20)
-        print(ProgramStore(".").key(trajrep.solve, (sim.problem, sim.solver()), {}))
+        print(ProgramStore(".").key(trajrep.solve, (sim.problem, trajrep.GaussNewton()), {}))
         """
     )
     proc = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=300
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    problem, solver = small_flow
+    problem, solver = small_problem
     here = ProgramStore(tmp_path).key(trajrep.solve, (problem, solver), {})
     assert here is not None and proc.stdout.split()[-1] == here

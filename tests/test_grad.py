@@ -92,17 +92,26 @@ SOLVER = trajrep.LevenbergMarquardt()
 def implicit_case():
     problem = _regularised()
 
-    def final_tracking(params):
+    def final(params):
+        # The final tracking error and the end angle of the first joint (a p*-dependent
+        # field besides the errors): one reverse-mode program for both gradients.
         sol = implicit_solve(_with(problem, params), SOLVER)
-        return sol.tracking_error_final[0], (sol.status, sol.control)
+        out = jnp.stack([sol.tracking_error_final[0], sol.states[-1, 0]])
+        return out, (out, sol.status, sol.control)
 
-    value_and_grad = jax.jit(jax.value_and_grad(final_tracking, has_aux=True))
+    jacobian = jax.jit(jax.jacrev(final, has_aux=True))
+
+    def value_and_grad(params):
+        # (value, (status, control)), gradient of the tracking error: rows 0.
+        rows, (out, status, control) = jacobian(params)
+        return (out[0], (status, control)), jax.tree_util.tree_map(lambda g: g[0], rows)
+
     (value, aux), grad = value_and_grad(IMPLICIT_PARAMS)
-    return problem, value_and_grad, value, aux, grad
+    return problem, value_and_grad, value, aux, grad, jacobian
 
 
 def test_implicit_solve_is_a_converged_solve(implicit_case):
-    problem, _, value, (status, control), _ = implicit_case
+    problem, _, value, (status, control), *_ = implicit_case
     assert int(status) == trajrep.Status.CONVERGED
     sol = trajrep.solve(_with(problem, IMPLICIT_PARAMS), SOLVER)
     np.testing.assert_allclose(float(value), float(sol.tracking_error_final[0]), rtol=1e-12)
@@ -112,7 +121,7 @@ def test_implicit_solve_is_a_converged_solve(implicit_case):
 def test_implicit_gradient_matches_finite_differences(implicit_case):
     # l1 (system), q0, the line's length (y_d), the weights, ρ: all against central FD of the
     # same jitted value (same LM settings), which is a different solve at each point.
-    _, value_and_grad, _, _, grad = implicit_case
+    _, value_and_grad, _, _, grad, _ = implicit_case
     fd = _central_differences(lambda p: value_and_grad(p)[0][0], IMPLICIT_PARAMS)
     _assert_matches_fd(_flat(grad), fd)
 
@@ -121,7 +130,7 @@ def test_implicit_gradient_matches_unrolled_newton(implicit_case):
     # The two derivatives of p*(φ) must agree: the implicit function theorem (CG on
     # Hessian-vector products, custom VJP) and forward-mode autodiff through a fixed number
     # of dense Newton steps on ∇Φ = 0 that start off the optimum.
-    problem, _, _, (_, p_implicit), g_implicit = implicit_case
+    problem, _, _, (_, p_implicit), g_implicit, _ = implicit_case
     integ = trajrep.RK4()
     # A start that does not depend on φ, off the optimum, so the unrolled map's
     # derivative is that of the iteration, not of the start.
@@ -167,19 +176,17 @@ def test_implicit_gradient_under_vmap(implicit_case):
 
 def test_implicit_gradient_of_the_states(implicit_case):
     # Gradients reach every p*-dependent field, not only the errors: a scalar of the
-    # states (the end angle of the first joint) against FD.
-    problem = implicit_case[0]
+    # states (the end angle of the first joint) against FD in l1.
+    jacobian = implicit_case[-1]
 
     def end_angle(l1):
-        params = (l1,) + IMPLICIT_PARAMS[1:]
-        return implicit_solve(_with(problem, params), SOLVER).states[-1, 0]
+        rows, (out, _, _) = jacobian((_real(l1),) + IMPLICIT_PARAMS[1:])
+        return float(out[1]), float(rows[0][1])
 
-    value_and_grad = jax.jit(jax.value_and_grad(end_angle))
-    x = _real(0.5)
-    g = float(value_and_grad(x)[1])
+    g = end_angle(0.5)[1]
     h = 5e-5
-    fd = (float(value_and_grad(x + h)[0]) - float(value_and_grad(x - h)[0])) / (2 * h)
-    assert g == pytest.approx(fd, rel=FD_RTOL)
+    fd = (end_angle(0.5 + h)[0] - end_angle(0.5 - h)[0]) / (2 * h)
+    assert g != 0.0 and g == pytest.approx(fd, rel=FD_RTOL)
 
 
 def test_implicit_solve_rejects_bad_options():
