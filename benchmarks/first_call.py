@@ -75,7 +75,8 @@ def _child_first_call(
     if setup:
         from trajrep._app import setup_application
 
-        programs = setup_application().programs if stored else None
+        app = setup_application()
+        programs = app.programs if stored else None
     else:
         jax.config.update("jax_enable_x64", True)
     import trajrep
