@@ -351,3 +351,14 @@ def test_verbose_says_where_the_time_goes(tmp_path):
     parts = rec["first_call_parts"]
     assert parts["trace_s"] > 0 and sum(parts.values()) < rec["first_call_s"]
     assert rec["certify_s"] > 0 and rec["first_call_s"] > rec["solve_s"] > 0
+    # A second process loads the solve's and the certificate's programs that the first
+    # stored beside the compilation cache: the same record, and the solver is not traced.
+    again = trajrep_cli(*args, "--json", str(tmp_path / "again.json"))
+    rec2 = json.loads((tmp_path / "again.json").read_text())
+    assert again.returncode == proc.returncode
+    assert rec2["first_call_parts"]["trace_s"] < 0.1 * parts["trace_s"]
+    timing = {"first_call_s", "compile_s", "solve_s", "solve_s_per_step", "certify_s"}
+    timing.add("first_call_parts")
+    assert {k: v for k, v in rec2.items() if k not in timing} == {
+        k: v for k, v in rec.items() if k not in timing
+    }
