@@ -17,6 +17,7 @@ import pytest
 import trajrep
 from benchmarks.flow import figure_eight, lane_change
 from trajrep._riccati import lq_factor, lq_solve, solve_lq
+from trajrep._solver.rosenbrock import fine_tracking_error
 
 jax.config.update("jax_enable_x64", True)
 
@@ -164,3 +165,25 @@ def test_batched_linearly_implicit_flow_equals_separate_solves():
         single = trajrep.solve(sim.problem, solver, u0=u0[i])
         assert int(sols.status[i]) == int(single.status)
         np.testing.assert_allclose(sols.error_final[i], single.error_final, rtol=1e-4)
+
+
+@pytest.mark.parametrize("substeps", [1, 4])
+def test_the_grid_checks_reintegration_sees_the_exact_control(substeps):
+    # The sampled control's fine stage controls (fixed blends of an interval's two
+    # samples) equal the generic ones (u(t) evaluated at each fine time), and with one
+    # substep the re-integration is the grid's own rollout.
+    problem = trajrep.paper.simulation(3, 12).problem
+    grid, control = problem.grid, problem.control
+    p = problem.u0 + 0.1 * jnp.sin(jnp.arange(problem.u0.size).reshape(problem.u0.shape))
+    blended = jax.jit(control.refined_stage_controls, static_argnums=2)(p, grid, substeps)
+    generic = jax.jit(
+        lambda p_, g: trajrep.AbstractControl.refined_stage_controls(control, p_, g, substeps)
+    )(p, grid)
+    assert blended.shape == (12 * substeps, 3, p.shape[1])
+    np.testing.assert_allclose(blended, generic, rtol=0, atol=1e-14)
+    fine = jax.jit(fine_tracking_error, static_argnums=2)(problem, p, substeps)
+    coarse = jnp.sum(trajrep.RK4().tracking_errors(problem, p)[0])
+    if substeps == 1:
+        np.testing.assert_allclose(fine, coarse, rtol=1e-13)
+    else:  # RK4's error falls by substeps^4: close to, but not equal to, the grid's
+        assert 0 < abs(float(fine - coarse)) < 0.05 * float(coarse)

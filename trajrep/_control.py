@@ -56,6 +56,16 @@ class AbstractControl(eqx.Module):
     def evaluate(self, p: Array, t: Float[Array, ""], grid: TimeGrid) -> Array:
         """``u(t)``, shape ``(m,)``, for any ``t`` in ``[0, T]``."""
 
+    def refined_stage_controls(self, p: Array, grid: TimeGrid, substeps: int) -> Array:
+        """The stage controls of RK4 on a grid ``substeps`` times finer, shape
+        ``(N substeps, 3, m)``: ``u`` at each fine step's start, midpoint and end (the
+        exact control, evaluated between samples; what a re-integration sees)."""
+        fine = jnp.linspace(0.0, 1.0, grid.num_steps * substeps + 1) * grid.horizon
+        mid = 0.5 * (fine[:-1] + fine[1:])
+        u_fine = jax.vmap(lambda t: self.evaluate(p, t, grid))(fine)
+        u_mid = jax.vmap(lambda t: self.evaluate(p, t, grid))(mid)
+        return jnp.stack([u_fine[:-1], u_mid, u_fine[1:]], axis=1)
+
     @abc.abstractmethod
     def mass_diagonal(self, grid: TimeGrid) -> Float[Array, " P"]:
         """Diagonal of the L2 mass matrix (one entry per row of ``p``)."""
@@ -111,6 +121,16 @@ class SampledControl(AbstractControl):
 
     def evaluate(self, p, t, grid):
         return jax.vmap(lambda col: jnp.interp(t, grid.ts, col), in_axes=1)(p)
+
+    def refined_stage_controls(self, p, grid, substeps):
+        # Linear within each interval, so the fine stages are fixed blends of its two
+        # samples: no search for the interval of each time (a uniform grid's fine times
+        # fall on known intervals).
+        s = jnp.arange(2 * substeps + 1, dtype=p.dtype) / (2 * substeps)  # 0, 1/2S, .., 1
+        frac = jnp.stack([s[0:-1:2], s[1::2], s[2::2]], axis=1)  # (S, 3)
+        u_k, du = p[:-1, None, None, :], (p[1:] - p[:-1])[:, None, None, :]
+        a = u_k + frac[None, :, :, None] * du  # (N, S, 3, m)
+        return a.reshape(-1, 3, p.shape[-1])
 
     def mass_diagonal(self, grid):
         return grid.trapezoid_weights

@@ -191,12 +191,14 @@ class FlowModel(eqx.Module):
         return self.direction(lin.errors, lin.jacobian)
 
     @eqx.filter_jit
-    def grid_gap(self, x: Array) -> Array:
-        """``|Σ e_fine - Σ e_T| / Σ e_fine``: how far the discrete tracking error is from a
-        re-integration on a grid ``grid_substeps`` times finer (:func:`fine_tracking_error`)."""
-        p = x.reshape(self.shape)
-        e_grid = jnp.sum(self.integrator.tracking_errors(self.problem, p)[0])
-        e_fine = fine_tracking_error(self.problem, p, self.grid_substeps)
+    def grid_gap(self, x: Array, errors: Array) -> Array:
+        """``|Σ e_fine - Σ e_T| / Σ e_fine``: how far the discrete tracking error (from the
+        objective's ``errors`` at ``x``) is from a re-integration on a grid
+        ``grid_substeps`` times finer (:func:`fine_tracking_error`)."""
+        problem, p = self.problem, x.reshape(self.shape)
+        # The tracking part of the objective's errors (no rollout of its own).
+        e_grid = jnp.sum(errors - problem.task.penalty(p, problem.control, problem.grid))
+        e_fine = fine_tracking_error(problem, p, self.grid_substeps)
         return jnp.abs(e_fine - e_grid) / jnp.maximum(jnp.abs(e_fine), jnp.finfo(x.dtype).tiny)
 
     @eqx.filter_jit
@@ -209,7 +211,7 @@ class FlowModel(eqx.Module):
         if self.grid_check_every is None:
             return errors, zero
         due = n1.astype(jnp.int32) % self.grid_check_every == 0
-        return errors, jax.lax.cond(due, lambda: self.grid_gap(x1), lambda: zero)
+        return errors, jax.lax.cond(due, lambda: self.grid_gap(x1, errors), lambda: zero)
 
     def _row_weights(self, c: Array) -> Array:
         # The weight of each output's residual rows in H_c: K1 one c for all, K2 c_i for row i.
@@ -417,12 +419,8 @@ def fine_tracking_error(problem: Problem, p: Array, substeps: int) -> Array:
     is a cheap stand-in for the adaptive certificate that can run along the flow.
     """
     system, grid, control, task = problem.system, problem.grid, problem.control, problem.task
-    N, S = grid.num_steps, substeps
-    tf = jnp.linspace(0.0, 1.0, N * S + 1) * grid.horizon
-    tm = 0.5 * (tf[:-1] + tf[1:])
-    uf = jax.vmap(lambda t: control.evaluate(p, t, grid))(tf)
-    um = jax.vmap(lambda t: control.evaluate(p, t, grid))(tm)
-    a = jnp.stack([uf[:-1], um, uf[1:]], axis=1)  # (N S, 3, m)
+    S = substeps
+    a = control.refined_stage_controls(p, grid, S)  # (N S, 3, m)
     # One RK4 step of length h / S: the same step on a grid S times finer, one scan over
     # all N S of them (one copy of the step in the program, not S), sampled every S-th.
     step = RK4().step_function(eqx.tree_at(lambda pr: pr.grid.horizon, problem, grid.horizon / S))

@@ -532,7 +532,7 @@ class ThetaFlow(AbstractSolver):
         if self.grid_tolerance is None:
             grid_bad = jnp.asarray(False)
         else:
-            grid_bad = unresolved(model.grid_gap(p.ravel()))
+            grid_bad = unresolved(model.grid_gap(p.ravel(), lin.errors))
         grid_bad = grid_bad & ~done0 & self.stop_rules
         rate_low = (rho < self.saturation) | (y_last["rho"] < self.saturation)
         step_low = jnp.where(done0, False, step_rate(theta_end, y_last, e) < step_floor_rate)
