@@ -413,10 +413,11 @@ def output_error_norm(tree) -> Array:
 def fine_tracking_error(problem: Problem, p: Array, substeps: int) -> Array:
     """Tracking ``Σ e_T`` with RK4 on ``substeps`` sub-intervals per grid interval.
 
-    The control is evaluated exactly between samples (``control.evaluate``), the
-    states are sampled at the grid nodes and summed by the same trapezoid rule,
-    as in :func:`trajrep.certify`; the RK4 error falls by ``substeps^4``, so this
-    is a cheap stand-in for the adaptive certificate that can run along the flow.
+    The control is evaluated exactly between samples
+    (``control.refined_stage_controls``), the states are sampled at the grid nodes
+    and summed by the same trapezoid rule, as in :func:`trajrep.certify`; the RK4
+    error falls by ``substeps^4``, so this is a cheap stand-in for the adaptive
+    certificate that can run along the flow.
     """
     system, grid, control, task = problem.system, problem.grid, problem.control, problem.task
     S = substeps
