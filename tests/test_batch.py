@@ -202,12 +202,13 @@ _SHARDED_SCRIPT = textwrap.dedent(
         y = ref[f"leaf{i}"]
         assert x.shape == y.shape, (i, x.shape, y.shape)
         assert np.array_equal(np.asarray(x), y, equal_nan=True), i
-    # 5 members on 2 devices: padded to 6, the pad dropped again.
-    odd = solve_sharded(problem, solver, u0[:5])
-    assert odd.status.shape == (5,)
-    np.testing.assert_array_equal(odd.status, ref["status"][:5])
-    np.testing.assert_array_equal(odd.num_steps, ref["num_steps"][:5])
-    np.testing.assert_allclose(odd.error_final, ref["error_final"][:5], rtol=1e-8)
+    # 7 members on 2 devices: padded to 8 (the program above, not a second one), the pad
+    # dropped again.
+    odd = solve_sharded(problem, solver, u0[:7])
+    assert odd.status.shape == (7,)
+    np.testing.assert_array_equal(odd.status, ref["status"][:7])
+    np.testing.assert_array_equal(odd.num_steps, ref["num_steps"][:7])
+    np.testing.assert_allclose(odd.error_final, ref["error_final"][:7], rtol=1e-8)
     print("SHARDED-OK")
     """
 )
