@@ -10,11 +10,15 @@ import tempfile
 # nbmake starts kernels that inherit this environment; humans get the notebooks' default.
 os.environ.setdefault("TRAJREP_NB_SAMPLES", "100")
 
-# XLA:CPU's legacy (non-MLIR) fusion emitters: they compile trajrep's programs faster than
-# XLA's default emitters, and a test run is mostly compilation. The library and the
-# applications leave XLA's defaults alone; this is the test run's choice, as a set XLA_FLAGS
-# (any value, empty included) is the user's.
-TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+# A test run is mostly compilation, so it compiles for compile time: XLA:CPU's legacy
+# (non-MLIR) fusion emitters, and XLA's backend (LLVM) at optimisation level 0. Level 0 takes
+# 20-35 % off each of trajrep's compiles; the programs run a few times slower, which a test run
+# hardly notices, and round differently in the last digits, which every test's tolerance
+# allows except where a test compares two programs to the rounding level and compiles both at
+# XLA's default level itself (tests/test_grad.py). The library and the applications leave
+# XLA's defaults alone, and tests/test_app.py runs the applications with their own settings;
+# this is the test run's choice, as a set XLA_FLAGS (any value, empty included) is the user's.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
 
 
 def _xla_accepts(flags: str) -> bool:
@@ -44,39 +48,39 @@ def pytest_configure(config):
 # first, so that both workers finish together, not one of them with a long file at the end.
 # Files not listed (new ones) count as UNLISTED_S. Only the order depends on these numbers.
 FILE_SECONDS = {
-    "tests/test_grad.py": 185,
-    "tests/test_cli.py": 185,
-    "tests/test_stiff_flow.py": 120,
-    "tests/test_integrate.py": 110,
-    "tests/test_batch.py": 80,
-    "notebooks/04_codesign.ipynb": 80,
-    "tests/test_methods.py": 75,
-    "notebooks/05_methods.ipynb": 75,
-    "tests/test_flow.py": 55,
-    "tests/test_interior_point.py": 50,
-    "tests/test_app.py": 50,
-    "tests/test_properties.py": 45,
-    "tests/test_validation.py": 45,
-    "notebooks/06_constraints.ipynb": 35,
-    "tests/test_protocol.py": 35,
-    "tests/test_system_speed.py": 35,
-    "tests/test_baseline.py": 30,
-    "notebooks/01_paper_simulations.ipynb": 30,
-    "tests/test_plan_cli.py": 25,
-    "notebooks/03_computation_classes.ipynb": 25,
-    "tests/test_checks.py": 25,
-    "notebooks/02_custom_system.ipynb": 20,
-    "tests/test_riccati.py": 15,
-    "tests/test_float32.py": 15,
-    "tests/test_io.py": 10,
-    "tests/test_ecsa.py": 10,
-    "tests/test_certificate.py": 10,
-    "tests/test_plot.py": 8,
-    "tests/test_planning_problems.py": 5,
-    "tests/test_constraints.py": 4,
-    "tests/test_jacobian.py": 2,
+    "tests/test_grad.py": 70,
+    "tests/test_integrate.py": 50,
+    "tests/test_cli.py": 45,
+    "tests/test_stiff_flow.py": 45,
+    "tests/test_batch.py": 35,
+    "notebooks/05_methods.ipynb": 35,
+    "tests/test_methods.py": 30,
+    "tests/test_app.py": 25,
+    "tests/test_interior_point.py": 25,
+    "notebooks/04_codesign.ipynb": 25,
+    "tests/test_flow.py": 20,
+    "notebooks/06_constraints.ipynb": 20,
+    "tests/test_baseline.py": 15,
+    "notebooks/01_paper_simulations.ipynb": 15,
+    "tests/test_system_speed.py": 15,
+    "tests/test_protocol.py": 15,
+    "tests/test_validation.py": 15,
+    "notebooks/03_computation_classes.ipynb": 15,
+    "tests/test_properties.py": 10,
+    "tests/test_plan_cli.py": 10,
+    "notebooks/02_custom_system.ipynb": 10,
+    "tests/test_checks.py": 10,
+    "tests/test_float32.py": 5,
+    "tests/test_riccati.py": 5,
+    "tests/test_io.py": 5,
+    "tests/test_certificate.py": 5,
+    "tests/test_plot.py": 4,
+    "tests/test_ecsa.py": 4,
+    "tests/test_planning_problems.py": 4,
+    "tests/test_constraints.py": 2,
+    "tests/test_jacobian.py": 1,
 }
-UNLISTED_S = 30
+UNLISTED_S = 15
 
 
 def pytest_collection_modifyitems(session, config, items):

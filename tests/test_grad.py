@@ -87,6 +87,11 @@ IMPLICIT_PARAMS = (
 )
 SOLVER = trajrep.LevenbergMarquardt()
 
+# XLA's default optimisation level for the programs whose outputs are compared to the rounding
+# level: two programs compiled alike at this level round alike (here, bit for bit), while at
+# the level-0 code generation of the test run (see conftest.py) they differ by ~1e-12.
+XLA_DEFAULT_LEVEL = {"xla_backend_optimization_level": 3}
+
 
 @pytest.fixture(scope="module")
 def implicit_case():
@@ -99,7 +104,7 @@ def implicit_case():
         out = jnp.stack([sol.tracking_error_final[0], sol.states[-1, 0]])
         return out, (out, sol.status, sol.control)
 
-    jacobian = jax.jit(jax.jacrev(final, has_aux=True))
+    jacobian = jax.jit(jax.jacrev(final, has_aux=True), compiler_options=XLA_DEFAULT_LEVEL)
 
     def value_and_grad(params):
         # (value, (status, control)), gradient of the tracking error: rows 0.
@@ -113,7 +118,11 @@ def implicit_case():
 def test_implicit_solve_is_a_converged_solve(implicit_case):
     problem, _, value, (status, control), *_ = implicit_case
     assert int(status) == trajrep.Status.CONVERGED
-    sol = trajrep.solve(_with(problem, IMPLICIT_PARAMS), SOLVER)
+    solve = jax.jit(
+        lambda params: trajrep.solve(_with(problem, params), SOLVER),
+        compiler_options=XLA_DEFAULT_LEVEL,
+    )
+    sol = solve(IMPLICIT_PARAMS)
     np.testing.assert_allclose(float(value), float(sol.tracking_error_final[0]), rtol=1e-12)
     np.testing.assert_allclose(control, sol.control, rtol=0, atol=1e-12)
 
