@@ -29,10 +29,8 @@ SCRIPT = textwrap.dedent(
         flags=os.environ.get("XLA_FLAGS"),
     )
     setup = trajrep.setup_application(cache=sys.argv[1] == "cache")
-    sol = None
-    if sys.argv[2] == "solve":
-        sim = trajrep.paper.simulation(3, num_steps=20)
-        sol = jax.block_until_ready(trajrep.solve(sim.problem, sim.solver()))
+    sim = trajrep.paper.simulation(3, num_steps=20)
+    sol = jax.block_until_ready(trajrep.solve(sim.problem, sim.solver()))
     print(json.dumps(dict(
         before=before,
         x64=bool(jax.config.jax_enable_x64),
@@ -42,8 +40,8 @@ SCRIPT = textwrap.dedent(
         cache_after=jax.config.jax_compilation_cache_dir,
         adjoint=trajrep.RK4().resolved_adjoint,
         hits=len(hits),
-        error=None if sol is None else float(sol.error_final[0]),
-        status=None if sol is None else int(sol.status),
+        error=float(sol.error_final[0]),
+        status=int(sol.status),
     )))
     """
 )
@@ -66,7 +64,7 @@ def run(tmp_path, *args, **env):
 
 def test_the_cache_is_written_and_hit_by_the_next_process(tmp_path):
     cache = tmp_path / "cache"
-    first = run(tmp_path, "cache", "solve", TRAJREP_CACHE_DIR=str(cache))
+    first = run(tmp_path, "cache", TRAJREP_CACHE_DIR=str(cache))
     # Importing trajrep changed nothing; the setup did.
     assert first["before"] == {"x64": False, "cache": None, "flags": None}
     assert first["x64"] and first["set_here"] and first["cache_dir"] == str(cache)
@@ -78,15 +76,14 @@ def test_the_cache_is_written_and_hit_by_the_next_process(tmp_path):
     sizes = [p.stat().st_size for p in cache.iterdir() if p.name.startswith("jit__solve")]
     assert sizes and max(sizes) > 100_000, sorted(p.name for p in cache.iterdir())
     # ... and the next process loads it: the same numbers, without compiling it again.
-    second = run(tmp_path, "cache", "solve", TRAJREP_CACHE_DIR=str(cache))
+    second = run(tmp_path, "cache", TRAJREP_CACHE_DIR=str(cache))
     assert second["hits"] > 0
     assert second["error"] == first["error"] and second["status"] == first["status"]
 
 
 def test_users_settings_win(tmp_path):
-    # XLA_FLAGS set (even empty) is the user's; TRAJREP_NO_CACHE leaves the cache off. (No
-    # solve: the settings are read before anything is compiled.)
-    out = run(tmp_path, "cache", "no-solve", XLA_FLAGS="", TRAJREP_NO_CACHE="1")
+    # XLA_FLAGS set (even empty) is the user's; TRAJREP_NO_CACHE leaves the cache off.
+    out = run(tmp_path, "cache", XLA_FLAGS="", TRAJREP_NO_CACHE="1")
     assert out["flags"] == "" and not out["set_here"] and out["cache_dir"] is None
     assert out["cache_after"] is None
     assert out["adjoint"] == "structured"  # XLA's default threshold: the structured adjoint
