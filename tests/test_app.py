@@ -30,7 +30,8 @@ SCRIPT = textwrap.dedent(
     )
     setup = trajrep.setup_application(cache=sys.argv[1] == "cache")
     sim = trajrep.paper.simulation(3, num_steps=20)
-    sol = jax.block_until_ready(trajrep.solve(sim.problem, sim.solver()))
+    solver = trajrep.GaussNewton() if sys.argv[2:] == ["gauss-newton"] else sim.solver()
+    sol = jax.block_until_ready(trajrep.solve(sim.problem, solver))
     print(json.dumps(dict(
         before=before,
         x64=bool(jax.config.jax_enable_x64),
@@ -82,8 +83,10 @@ def test_the_cache_is_written_and_hit_by_the_next_process(tmp_path):
 
 
 def test_users_settings_win(tmp_path):
-    # XLA_FLAGS set (even empty) is the user's; TRAJREP_NO_CACHE leaves the cache off.
-    out = run(tmp_path, "cache", XLA_FLAGS="", TRAJREP_NO_CACHE="1")
+    # XLA_FLAGS set (even empty) is the user's; TRAJREP_NO_CACHE leaves the cache off, and a
+    # solve does not switch it on (Gauss-Newton: a solve at a fraction of the θ-flow's compile
+    # at XLA's default level, which the test above runs).
+    out = run(tmp_path, "cache", "gauss-newton", XLA_FLAGS="", TRAJREP_NO_CACHE="1")
     assert out["flags"] == "" and not out["set_here"] and out["cache_dir"] is None
     assert out["cache_after"] is None
     assert out["adjoint"] == "structured"  # XLA's default threshold: the structured adjoint
