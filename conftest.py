@@ -21,9 +21,21 @@ os.environ.setdefault("TRAJREP_NB_SAMPLES", "100")
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
 
 
+# XLA parses XLA_FLAGS when a CPU client starts. jaxlib's own client starts in a fifth of the
+# time of `import jax; jax.devices()` (which it falls back to if jaxlib's names change).
+_PROBE = """
+try:
+    from jaxlib import _jax
+    _jax.get_tfrt_cpu_client()
+except (ImportError, AttributeError, TypeError):
+    import jax
+    jax.devices()
+"""
+
+
 def _xla_accepts(flags: str) -> bool:
     # XLA aborts the process on a flag it does not know (a newer jaxlib may drop this one).
-    probe = [sys.executable, "-c", "import jax; jax.devices()"]
+    probe = [sys.executable, "-c", _PROBE]
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     return subprocess.run(probe, env=env, capture_output=True).returncode == 0
 
