@@ -151,3 +151,8 @@ def test_second_call_does_not_recompile():
     sol = trajrep.solve(problem, solver, u0=problem.u0 * 1.1)
     assert len(system.traces) == count + 2 * per_check
     assert np.isfinite(float(sol.error_final[0]))
+    # throw=True checks the result after the solve's program: the same program, no trace.
+    assert trajrep.Status(int(sol.status)).successful
+    checked = trajrep.solve(problem, solver, u0=problem.u0 * 1.1, throw=True)
+    assert len(system.traces) == count + 3 * per_check
+    np.testing.assert_array_equal(checked.control, sol.control)

@@ -57,9 +57,12 @@ def solve(
         solver: the method; default :class:`ThetaFlow` (the paper's θ-flow (13)).
         u0: initial control parameters, overriding ``problem.u0`` (shape of
             ``problem.u0``). Batch over it with ``jax.vmap``.
-        throw: raise an error (inside jit, through ``equinox``'s runtime errors)
+        throw: raise an error (also inside jit, through ``equinox``'s runtime errors)
             when the solve does not succeed (ends other than ``CONVERGED``,
             ``SATURATED`` or ``UNRESOLVED``); the message names the stop rule that fired.
+            The check runs on the solve's result, outside its compiled program, so
+            ``throw=True`` and ``throw=False`` share one program (and it can be kept in
+            the persistent compilation cache, which holds no program with a host callback).
 
     Returns:
         A :class:`Solution` pytree; ``sol.status``, ``sol.reason`` and
@@ -74,7 +77,8 @@ def solve(
     solver = ThetaFlow() if solver is None else solver
     check_entry(problem, solver)
     p0 = problem.u0 if u0 is None else check_initial_control(problem, u0)
-    return _solve(problem, solver, p0, throw)
+    sol = _solve(problem, solver, p0)
+    return raise_unless_successful(sol) if throw else sol
 
 
 _ERRORS = tuple(
@@ -92,6 +96,5 @@ def raise_unless_successful(sol: Solution) -> Solution:
 
 
 @eqx.filter_jit
-def _solve(problem, solver, p0, throw):
-    sol = solver.run(problem, p0)
-    return raise_unless_successful(sol) if throw else sol
+def _solve(problem, solver, p0):
+    return solver.run(problem, p0)
