@@ -23,7 +23,7 @@ from jaxtyping import Array
 
 from ._problem import Problem
 from ._solution import Solution, Status
-from ._solve import _solve, check_entry, raise_unless_successful
+from ._solve import check_entry, checked_solve
 from ._solver import AbstractSolver, ThetaFlow
 
 # ---------------------------------------------------------------------------
@@ -118,8 +118,7 @@ def _one(problem: Problem, solver: AbstractSolver, args: dict, throw: bool) -> S
         # (the rate in (13), theta_max and the step bounds scale with 1/γ).
         solver = eqx.tree_at(lambda s: s.gamma, solver, args["gamma"])
     p0 = problem.u0 if args["u0"] is None else args["u0"]
-    sol = _solve(problem, solver, p0)
-    return raise_unless_successful(sol) if throw else sol
+    return checked_solve(problem, solver, p0, throw)
 
 
 def _map_members(member, mapped, chunk_size):

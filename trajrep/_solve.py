@@ -77,8 +77,7 @@ def solve(
     solver = ThetaFlow() if solver is None else solver
     check_entry(problem, solver)
     p0 = problem.u0 if u0 is None else check_initial_control(problem, u0)
-    sol = _solve(problem, solver, p0)
-    return raise_unless_successful(sol) if throw else sol
+    return checked_solve(problem, solver, p0, throw)
 
 
 _ERRORS = tuple(
@@ -98,3 +97,10 @@ def raise_unless_successful(sol: Solution) -> Solution:
 @eqx.filter_jit
 def _solve(problem, solver, p0):
     return solver.run(problem, p0)
+
+
+def checked_solve(problem: Problem, solver: AbstractSolver, p0: Array, throw: bool) -> Solution:
+    """The compiled solve, then (``throw``) the check of its result, outside the solve's
+    program: ``throw=True`` and ``throw=False`` share that program."""
+    sol = _solve(problem, solver, p0)
+    return raise_unless_successful(sol) if throw else sol
