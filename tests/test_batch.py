@@ -66,11 +66,18 @@ def test_batch_of_u0_equals_separate_solves(sim3, u0_batch, batch8):
     assert len(set(np.asarray(sols.num_steps).tolist())) > 1
 
 
-def _blowup_problem():
+def _blowup_problem(traces=None):
     # q' = u q^2 from q(0) = 1 escapes to infinity at t = 1/u: a constant control
-    # u >= 1 on T = 1 makes the rollout overflow, smaller ones are harmless.
+    # u >= 1 on T = 1 makes the rollout overflow, smaller ones are harmless. ``traces``
+    # gets an entry each time JAX traces the drift (never while a compiled program runs).
+    traces = [] if traces is None else traces
+
+    def drift(q):
+        traces.append(1)
+        return jnp.zeros(1)
+
     system = trajrep.FunctionSystem(
-        drift=lambda q: jnp.zeros(1),
+        drift=drift,
         control_matrix=lambda q: (q**2)[:, None],
         output=lambda q: q,
         state_dim=1,
@@ -83,7 +90,8 @@ def _blowup_problem():
 
 
 def test_one_member_diverging_spares_the_others():
-    problem = _blowup_problem()
+    traces = []
+    problem = _blowup_problem(traces)
     solver = trajrep.ThetaFlow(gamma=2.0, theta_solver=EXPLICIT)
     ones = jnp.ones_like(problem.u0)
     u0 = jnp.array([0.1, 3.0, -0.2, 0.3])[:, None, None] * ones
@@ -94,8 +102,19 @@ def test_one_member_diverging_spares_the_others():
     assert np.all(status[[0, 2, 3]] != Status.DIVERGED)
     # The same batch with a harmless member in place of the diverging one: the
     # other members are bit for bit the same (same compiled code, no cross-talk).
+    before = len(traces)
     healthy = solve_batch(problem, solver, u0=u0.at[1].set(0.25 * ones))
+    per_call = len(traces) - before  # the entry point's shape checks: the program is reused
     assert int(healthy.status[1]) != Status.DIVERGED
+    # throw=True checks the batch's result after its program (the same one: no more traces
+    # than a plain call), naming the rule of the first member that failed (member 0 ended
+    # stalled, member 1 diverged).
+    before = len(traces)
+    with pytest.raises(Exception, match="solve_batch: a member ended stalled: .*dtheta_min"):
+        jax.block_until_ready(solve_batch(problem, solver, u0=u0, throw=True))
+    assert len(traces) - before == per_call
+    with pytest.raises(Exception, match="solve_batch: a member ended diverged: .*non-finite"):
+        jax.block_until_ready(solve_batch(problem, solver, u0=u0[1:2], throw=True))
     for x, y in zip(jax.tree.leaves(sols), jax.tree.leaves(healthy), strict=True):
         np.testing.assert_array_equal(np.asarray(x)[[0, 2, 3]], np.asarray(y)[[0, 2, 3]])
     # The best member never is the diverged one.

@@ -165,6 +165,12 @@ def test_batched_linearly_implicit_flow_equals_separate_solves():
         single = trajrep.solve(sim.problem, solver, u0=u0[i])
         assert int(sols.status[i]) == int(single.status)
         np.testing.assert_allclose(sols.error_final[i], single.error_final, rtol=1e-4)
+    # Both members succeed, so throw=True returns the same batch (the program is shared;
+    # the check runs on its result).
+    assert all(trajrep.Status(int(s)).successful for s in np.asarray(sols.status))
+    checked = trajrep.solve_batch(sim.problem, solver, u0=u0, throw=True)
+    np.testing.assert_array_equal(checked.control, sols.control)
+    np.testing.assert_array_equal(checked.status, sols.status)
 
 
 @pytest.mark.parametrize("substeps", [1, 4])

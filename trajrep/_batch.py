@@ -23,7 +23,7 @@ from jaxtyping import Array
 
 from ._problem import Problem
 from ._solution import Solution, Status
-from ._solve import check_entry, checked_solve
+from ._solve import _solve, check_entry, raise_unless_successful
 from ._solver import AbstractSolver, ThetaFlow
 
 # ---------------------------------------------------------------------------
@@ -107,7 +107,7 @@ def _problem_batch_size(problem: Problem, problem_axes) -> int:
 # The batched core.
 
 
-def _one(problem: Problem, solver: AbstractSolver, args: dict, throw: bool) -> Solution:
+def _one(problem: Problem, solver: AbstractSolver, args: dict) -> Solution:
     """One member of the batch: substitute its own arrays, then the usual solve."""
     if args["q0"] is not None:
         problem = eqx.tree_at(lambda p: p.q0, problem, args["q0"])
@@ -118,7 +118,7 @@ def _one(problem: Problem, solver: AbstractSolver, args: dict, throw: bool) -> S
         # (the rate in (13), theta_max and the step bounds scale with 1/γ).
         solver = eqx.tree_at(lambda s: s.gamma, solver, args["gamma"])
     p0 = problem.u0 if args["u0"] is None else args["u0"]
-    return checked_solve(problem, solver, p0, throw)
+    return _solve(problem, solver, p0)
 
 
 def _map_members(member, mapped, chunk_size):
@@ -137,11 +137,11 @@ def _map_members(member, mapped, chunk_size):
 
 
 @eqx.filter_jit
-def _solve_batch(problem, solver, args, problem_axes, chunk_size, throw):
+def _solve_batch(problem, solver, args, problem_axes, chunk_size):
     # Only the given arrays get the batch axis; the problem and solver are shared.
     if problem_axes is None:
-        return _map_members(lambda a: _one(problem, solver, a, throw), args, chunk_size)
-    return _map_members(lambda m: _one(m[0], solver, m[1], throw), (problem, args), chunk_size)
+        return _map_members(lambda a: _one(problem, solver, a), args, chunk_size)
+    return _map_members(lambda m: _one(m[0], solver, m[1]), (problem, args), chunk_size)
 
 
 def solve_batch(
@@ -182,8 +182,10 @@ def solve_batch(
             An int solves chunks of that many members one after another
             (``jax.lax.map``); ``1`` is a compiled loop of single solves, which
             is as fast per problem as single solves on a CPU.
-        throw: raise if any member ends neither converged nor saturated (as
-            :func:`trajrep.solve`).
+        throw: raise if any member ends other than converged, saturated or unresolved
+            (as :func:`trajrep.solve`), naming the stop rule of the first such member.
+            The check runs on the batch's result, outside its compiled program, so
+            ``throw=True`` and ``throw=False`` share one program.
 
     Returns:
         A :class:`Solution` whose leaves have a leading batch axis ``B``:
@@ -210,7 +212,8 @@ def solve_batch(
         raise ValueError("solve_batch needs at least one batched argument (u0, q0, gamma, desired)")
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size must be None or an int >= 1; got {chunk_size!r}")
-    return _solve_batch(problem, solver, args, problem_axes, chunk_size, throw)
+    sols = _solve_batch(problem, solver, args, problem_axes, chunk_size)
+    return raise_unless_successful(sols) if throw else sols
 
 
 def take(solutions: Solution, index: int | Array) -> Solution:

@@ -11,11 +11,11 @@ benchmark command, the notebooks) call it at start-up unless told not to.
 Why trajrep's programs can be cached at all: JAX does not store a program that
 holds a host callback (``jax.debug.print``, ``jax.pure_callback``, equinox's runtime
 errors), and neither does it say so unless asked. The solvers keep such callbacks
-out of their programs (``solve(..., throw=True)`` checks the result after the solve's
-program, in a small program of its own); ``solve_batch(..., throw=True)`` adds one (its
-runtime error), and so does a :class:`~trajrep.ThetaFlow` whose ``gamma`` or
-``theta_max`` is an array (diffrax then checks the traced θ interval at run time): those
-programs are compiled afresh in each process.
+out of their programs (``solve(..., throw=True)`` and ``solve_batch(..., throw=True)``
+check the result after the solve's program, in a small program of its own); a
+:class:`~trajrep.ThetaFlow` whose ``gamma`` or ``theta_max`` is an array adds one (diffrax
+then checks the traced θ interval at run time): such a program is compiled afresh in each
+process.
 """
 
 from __future__ import annotations

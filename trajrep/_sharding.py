@@ -34,7 +34,7 @@ def _solve_sharded(problem, solver, args, mesh, chunk_size):
         # Each device solves its own slice with its own while loop: nothing is
         # communicated, so a device's loop ends when its own members stop.
         pr, so, a = eqx.combine(dyn, static)
-        return _map_members(lambda a_: _one(pr, so, a_, False), a, chunk_size)
+        return _map_members(lambda a_: _one(pr, so, a_), a, chunk_size)
 
     # The problem and solver are replicated (P()); the batched arguments and
     # every leaf of the result are split over the batch axis.

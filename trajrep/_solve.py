@@ -80,17 +80,28 @@ def solve(
     return checked_solve(problem, solver, p0, throw)
 
 
-_ERRORS = tuple(
-    f"trajrep.solve: the solve ended {r.status.name.lower()}: {r.message}" for r in StopReason
-)
+def _messages(entry: str, subject: str) -> tuple[str, ...]:
+    # One message per stop rule, in StopReason's order (the runtime error's branch index).
+    return tuple(
+        f"{entry}: {subject} ended {r.status.name.lower()}: {r.message}" for r in StopReason
+    )
+
+
+_ERRORS = _messages("trajrep.solve", "the solve")
+_BATCH_ERRORS = _messages("trajrep.solve_batch", "a member")
 
 
 def raise_unless_successful(sol: Solution) -> Solution:
-    """``sol`` with a runtime error attached that fires unless it converged or saturated."""
+    """``sol`` with a runtime error attached that fires unless it converged, saturated or
+    ended unresolved. A batched ``sol`` (``status`` of shape ``(B,)``) fires unless every
+    member did, naming the stop rule of the first member that did not."""
     failed = (sol.status != Status.CONVERGED) & (sol.status != Status.SATURATED)
-    failed = failed & (sol.status != Status.UNRESOLVED)
-    index = jnp.clip(sol.reason, 0, len(_ERRORS) - 1)
-    status = eqx.branched_error_if(sol.status, failed, index, _ERRORS)
+    failed = (failed & (sol.status != Status.UNRESOLVED)).ravel()
+    # The first failing member's rule (a single solve: its own); one scalar branch index.
+    reason = sol.reason.ravel()[jnp.argmax(failed)]
+    index = jnp.clip(reason, 0, len(_ERRORS) - 1)
+    messages = _ERRORS if sol.status.ndim == 0 else _BATCH_ERRORS
+    status = eqx.branched_error_if(sol.status, jnp.any(failed), index, messages)
     return eqx.tree_at(lambda s: s.status, sol, status)
 
 
