@@ -11,14 +11,20 @@ import tempfile
 os.environ.setdefault("TRAJREP_NB_SAMPLES", "100")
 
 # A test run is mostly compilation, so it compiles for compile time: XLA:CPU's legacy
-# (non-MLIR) fusion emitters, and XLA's backend (LLVM) at optimisation level 0. Level 0 takes
-# 20-35 % off each of trajrep's compiles; the programs run a few times slower, which a test run
-# hardly notices, and round differently in the last digits, which every test's tolerance
-# allows except where a test compares two programs to the rounding level and compiles both at
-# XLA's default level itself (tests/test_grad.py). The library and the applications leave
-# XLA's defaults alone, and tests/test_app.py runs the applications with their own settings;
-# this is the test run's choice, as a set XLA_FLAGS (any value, empty included) is the user's.
-TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+# (non-MLIR) fusion emitters, XLA's backend (LLVM) at optimisation level 0, and no
+# loop-invariant code motion among XLA's HLO passes. Level 0 takes 20-35 % off each of
+# trajrep's compiles; code motion is the costliest HLO pass on programs with many while loops
+# (a gradient through the θ-flow's checkpointed loop: 10-40 % of its compile) and only moves
+# work out of loop bodies. The programs run a few times slower, which a test run hardly
+# notices, and round differently in the last digits, which every test's tolerance allows
+# except where a test compares two programs to the rounding level and compiles both at XLA's
+# default level itself (tests/test_grad.py). The library and the applications leave XLA's
+# defaults alone, and tests/test_app.py runs the applications with their own settings; this
+# is the test run's choice, as a set XLA_FLAGS (any value, empty included) is the user's.
+TEST_XLA_FLAGS = (
+    "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+    " --xla_disable_hlo_passes=while-loop-invariant-code-motion"
+)
 
 
 # XLA parses XLA_FLAGS when a CPU client starts. jaxlib's own client starts in a fifth of the
