@@ -13,9 +13,9 @@ os.environ.setdefault("TRAJREP_NB_SAMPLES", "100")
 # A test run is mostly compilation, so it compiles for compile time: XLA:CPU's legacy
 # (non-MLIR) fusion emitters, XLA's backend (LLVM) at optimisation level 0, and no
 # loop-invariant code motion among XLA's HLO passes. Level 0 takes 20-35 % off each of
-# trajrep's compiles; code motion is the costliest HLO pass on programs with many while loops
-# (a gradient through the θ-flow's checkpointed loop: 10-40 % of its compile) and only moves
-# work out of loop bodies. The programs run a few times slower, which a test run hardly
+# trajrep's compiles; code motion is the costliest single HLO pass on programs with many while
+# loops (a gradient through the θ-flow's checkpointed loop: 10-30 % of its compile) and only
+# moves work out of loop bodies. The programs run a few times slower, which a test run hardly
 # notices, and round differently in the last digits, which every test's tolerance allows
 # except where a test compares two programs to the rounding level and compiles both at XLA's
 # default level itself (tests/test_grad.py). The library and the applications leave XLA's
