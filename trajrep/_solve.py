@@ -77,7 +77,8 @@ def solve(
     solver = ThetaFlow() if solver is None else solver
     check_entry(problem, solver)
     p0 = problem.u0 if u0 is None else check_initial_control(problem, u0)
-    return checked_solve(problem, solver, p0, throw)
+    sol = _solve(problem, solver, p0)
+    return raise_unless_successful(sol) if throw else sol
 
 
 def _messages(entry: str, subject: str) -> tuple[str, ...]:
@@ -108,10 +109,3 @@ def raise_unless_successful(sol: Solution) -> Solution:
 @eqx.filter_jit
 def _solve(problem, solver, p0):
     return solver.run(problem, p0)
-
-
-def checked_solve(problem: Problem, solver: AbstractSolver, p0: Array, throw: bool) -> Solution:
-    """The compiled solve, then (``throw``) the check of its result, outside the solve's
-    program: ``throw=True`` and ``throw=False`` share that program."""
-    sol = _solve(problem, solver, p0)
-    return raise_unless_successful(sol) if throw else sol
