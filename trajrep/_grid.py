@@ -27,11 +27,28 @@ class TimeGrid(eqx.Module):
         return jnp.asarray(self.horizon) / self.num_steps
 
     @property
+    def _fixed(self) -> bool:
+        # A Python horizon: the grid's arrays are constants, computed in NumPy by the same
+        # float64 arithmetic, so that out of jit a new N compiles no small program for each
+        # operation. An array or traced horizon takes the jnp path.
+        return isinstance(self.horizon, int | float)
+
+    @staticmethod
+    def _array(values: np.ndarray) -> Array:
+        return jnp.asarray(values, dtype=jnp.result_type(float))
+
+    @property
     def ts(self) -> Float[Array, " N+1"]:
-        return jnp.linspace(0.0, 1.0, self.num_steps + 1) * self.horizon
+        unit = np.linspace(0.0, 1.0, self.num_steps + 1)
+        if self._fixed:
+            return self._array(unit * self.horizon)
+        return self._array(unit) * self.horizon
 
     @property
     def midpoints(self) -> Float[Array, " N"]:
+        if self._fixed:
+            ts = np.linspace(0.0, 1.0, self.num_steps + 1) * self.horizon
+            return self._array(0.5 * (ts[:-1] + ts[1:]))
         ts = self.ts
         return 0.5 * (ts[:-1] + ts[1:])
 
@@ -41,4 +58,6 @@ class TimeGrid(eqx.Module):
         # A constant pattern times h: one multiply to trace, not two scatters.
         pattern = np.ones(self.num_steps + 1)
         pattern[[0, -1]] = 0.5
-        return jnp.asarray(pattern, dtype=jnp.result_type(float)) * self.step
+        if self._fixed:
+            return self._array(pattern * (self.horizon / self.num_steps))
+        return self._array(pattern) * self.step
