@@ -137,6 +137,16 @@ def test_batch_of_gamma_rescales_theta(sim3):
         solve_batch(problem, solver, gamma=jnp.array([1.0, -1.0]))
 
 
+def test_take_picks_a_member_and_names_a_bad_index():
+    tree = {"a": jnp.arange(6.0).reshape(3, 2), "b": jnp.arange(3)}
+    assert take(tree, -1)["a"].tolist() == [4.0, 5.0] and int(take(tree, 1)["b"]) == 1
+    assert take(tree, slice(1, 3))["a"].shape == (2, 2)
+    with pytest.raises(IndexError, match=r"index must be in \[-3, 3\) for a batch of 3; got 3"):
+        take(tree, 3)
+    with pytest.raises(ValueError, match=r"must be batched.*\(\)"):
+        take({"a": jnp.zeros(())}, 0)
+
+
 def test_batch_of_q0_and_desired(sim3):
     problem, solver = sim3
     q0 = jnp.array([[0.0, 0.0, 0.0], [0.1, -0.1, 0.0], [0.0, 0.2, 0.3]])

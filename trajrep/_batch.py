@@ -217,10 +217,36 @@ def solve_batch(
 
 
 def take(solutions: Solution, index: int | Array) -> Solution:
-    """Member ``index`` of a batched :class:`Solution`, as an unbatched solution."""
+    """Member ``index`` of a batched :class:`Solution` (or of any pytree batched the same
+    way, every array with the batch axis first), as an unbatched one; a slice keeps a batch.
+
+    Raises:
+        ValueError: ``solutions`` holds an array without a batch axis.
+        IndexError: a concrete ``index`` outside ``[-B, B)`` for a batch of ``B``.
+    """
+    if isinstance(index, slice):
+        return jax.tree.map(lambda x: x[index], solutions)
+    shapes = [jnp.shape(x) for x in jax.tree.leaves(solutions) if eqx.is_array(x)]
+    if not shapes or not all(shapes):
+        raise ValueError(
+            "solutions must be batched (every array with a leading batch axis); got arrays "
+            f"of shapes {shapes}"
+        )
+    size = shapes[0][0]
+    if isinstance(index, int | np.integer) and not -size <= index < size:
+        raise IndexError(f"index must be in [-{size}, {size}) for a batch of {size}; got {index}")
+    return _take(solutions, jnp.asarray(index))
+
+
+@eqx.filter_jit
+def _take(solutions: Solution, index: Array) -> Solution:
+    # One small program for the whole solution, not one eager gather per leaf (each a
+    # compilation of its own at a new shape); the index is traced, so it is the same
+    # program for every member.
     return jax.tree.map(lambda x: x[index], solutions)
 
 
+@eqx.filter_jit
 def best_index(solutions: Solution) -> Array:
     """Index of the lowest final ``sum(e_T)`` among the members that did not diverge.
 
