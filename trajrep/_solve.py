@@ -92,10 +92,15 @@ _ERRORS = _messages("trajrep.solve", "the solve")
 _BATCH_ERRORS = _messages("trajrep.solve_batch", "a member")
 
 
+@eqx.filter_jit
 def raise_unless_successful(sol: Solution) -> Solution:
     """``sol`` with a runtime error attached that fires unless it converged, saturated or
     ended unresolved. A batched ``sol`` (``status`` of shape ``(B,)``) fires unless every
-    member did, naming the stop rule of the first member that did not."""
+    member did, naming the stop rule of the first member that did not.
+
+    Compiled on its own (a few operations, one small program per solution shape), after
+    the solve's program: the runtime error is a host callback, which would keep the solve's
+    program out of JAX's persistent compilation cache."""
     failed = (sol.status != Status.CONVERGED) & (sol.status != Status.SATURATED)
     failed = (failed & (sol.status != Status.UNRESOLVED)).ravel()
     # The first failing member's rule (a single solve: its own); one scalar branch index.
