@@ -59,3 +59,27 @@ def test_damping_keeps_the_step_finite(sim2):
     )
     v = trajrep.pseudo_inverse(zero, lin.errors, damping=1e-6)
     assert np.all(np.isfinite(v))
+
+
+@pytest.mark.parametrize("horizon", [5.0, 7.3, 3])
+def test_grid_of_a_python_horizon_equals_the_traced_grid(horizon):
+    """A Python horizon's nodes, midpoints and trapezoid weights (NumPy constants) are those
+    of the same horizon as an array, bit for bit (the same float64 operations), and under jit
+    to the rounding (XLA may rearrange a fused expression); they are k T / N, the interval
+    centres and the trapezoid rule's weights (summing to T)."""
+    n = 40
+
+    def arrays(grid):
+        return grid.ts, grid.midpoints, grid.trapezoid_weights
+
+    fixed = arrays(trajrep.TimeGrid(horizon, n))
+    as_array = arrays(trajrep.TimeGrid(jnp.asarray(float(horizon)), n))
+    traced = jax.jit(lambda T: arrays(trajrep.TimeGrid(T, n)))(float(horizon))
+    for a, b, c in zip(fixed, as_array, traced, strict=True):
+        assert a.dtype == b.dtype == c.dtype == jnp.float64
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, c, rtol=1e-15, atol=0)
+    ts, mid, w = map(np.asarray, fixed)
+    np.testing.assert_allclose(ts, np.arange(n + 1) * horizon / n, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(mid, (np.arange(n) + 0.5) * horizon / n, rtol=1e-15)
+    assert w[0] == w[-1] == 0.5 * w[1] and np.isclose(w.sum(), horizon, rtol=1e-14)
