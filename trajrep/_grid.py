@@ -38,16 +38,19 @@ class TimeGrid(eqx.Module):
         return jnp.asarray(values, dtype=jnp.result_type(float))
 
     @property
+    def _unit(self) -> np.ndarray:
+        return np.linspace(0.0, 1.0, self.num_steps + 1)
+
+    @property
     def ts(self) -> Float[Array, " N+1"]:
-        unit = np.linspace(0.0, 1.0, self.num_steps + 1)
         if self._fixed:
-            return self._array(unit * self.horizon)
-        return self._array(unit) * self.horizon
+            return self._array(self._unit * self.horizon)
+        return self._array(self._unit) * self.horizon
 
     @property
     def midpoints(self) -> Float[Array, " N"]:
         if self._fixed:
-            ts = np.linspace(0.0, 1.0, self.num_steps + 1) * self.horizon
+            ts = self._unit * self.horizon
             return self._array(0.5 * (ts[:-1] + ts[1:]))
         ts = self.ts
         return 0.5 * (ts[:-1] + ts[1:])
