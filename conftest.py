@@ -2,6 +2,7 @@
 process of a test run shares one XLA configuration and one compilation cache, and the longest
 files start first."""
 
+import gc
 import os
 import subprocess
 import sys
@@ -25,6 +26,14 @@ TEST_XLA_FLAGS = (
     "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
     " --xla_disable_hlo_passes=while-loop-invariant-code-motion"
 )
+
+
+# Tracing allocates millions of short-lived Python objects, and at Python's default threshold
+# (a collection every 700 net allocations) the garbage collector takes about a tenth of the
+# tracing and lowering of a θ-flow program; the test processes (this one and the xdist workers)
+# collect far less often, with the objects of the imports frozen out of the collections
+# (tests/conftest.py). Their peak memory is unchanged (about 3.1-3.4 GB, either way).
+gc.set_threshold(50_000, 20, 100)
 
 
 # XLA parses XLA_FLAGS when a CPU client starts. jaxlib's own client starts in a fifth of the
