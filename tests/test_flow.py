@@ -127,6 +127,30 @@ def test_vmap_over_initial_controls_equals_separate_solves():
         assert int(batched.num_steps[i]) == int(single.num_steps)
 
 
+@pytest.mark.parametrize(
+    "options",
+    [
+        dict(theta_solver=diffrax.Tsit5()),  # the paper's: explicit, adaptive Δθ
+        dict(theta_solver=diffrax.Tsit5(), dtheta=0.05),  # explicit, fixed Δθ
+        dict(),  # the linearly implicit default
+    ],
+    ids=["explicit-adaptive", "explicit-fixed", "linearly-implicit"],
+)
+def test_a_start_with_zero_error_is_converged_at_once(options):
+    # A unicycle at rest on a desired output that stays at its start: u = 0 gives e_T = 0
+    # exactly, where e_T(0) scales nothing (the damping) and the realised rate is 0/0.
+    system = trajrep.systems.Unicycle()
+    task = trajrep.ScalarTaskMap(lambda t: jnp.zeros(3))
+    problem = trajrep.Problem(system, task, jnp.zeros(3), lambda t: jnp.zeros(2) + 0.0 * t, 2.0, 10)
+    assert float(trajrep.RK4().errors(problem, problem.u0)[0][0]) == 0.0
+    sol = trajrep.solve(problem, trajrep.ThetaFlow(**options))
+    assert sol.status == trajrep.Status.CONVERGED, sol.message
+    assert sol.reason == trajrep.StopReason.TARGET
+    assert int(sol.num_steps) == 0 and float(sol.progress_final) == 0.0
+    np.testing.assert_array_equal(sol.control, problem.u0)
+    assert float(sol.error_final[0]) == 0.0
+
+
 class CountingUnicycle(trajrep.systems.Unicycle):
     traces: list = eqx.field(static=True, default_factory=list)
 

@@ -133,6 +133,15 @@ class _StiffPart(eqx.Module):
     row: Array | None = None  # (r,): the weight of each output's residual rows in H_c
 
 
+def fraction_realised(fall: Array, e: Array) -> Array:
+    """``ρ = 1^T fall / 1^T e``: the fraction of ``γ`` a damped flow realises, where ``fall``
+    is ``Γ (Γ + ε²)^{-1} e``. At ``e_T = 0`` exactly (an exact solution) it is 1, not 0/0:
+    there is nothing left to reduce, and the flow is not saturated."""
+    total = jnp.sum(e)
+    exact = total == 0
+    return jnp.where(exact, 1.0, jnp.sum(fall) / jnp.where(exact, 1.0, total))
+
+
 class FlowModel(eqx.Module):
     """The θ-flow's field ``f(p)`` (flattened controls) and the stiff part of its Jacobian.
 
@@ -182,7 +191,7 @@ class FlowModel(eqx.Module):
     def realised_rate(self, e: Array, J: Array) -> Array:
         """``ρ = 1^T Γ (Γ + ε²)^{-1} e / 1^T e``: the fraction of γ the damped flow realises."""
         c, _, gram = self.coefficients(e, J)
-        return jnp.sum(gram @ c) / jnp.sum(e)
+        return fraction_realised(gram @ c, e)
 
     @eqx.filter_jit
     def field(self, x: Array) -> Array:

@@ -69,7 +69,7 @@ from .._jacobian import Linearisation, linearise, pseudo_inverse
 from .._problem import Problem
 from .._solution import Solution, StopReason, build_solution
 from ._base import AbstractSolver
-from .rosenbrock import FlowModel, RosenbrockW, output_error_norm
+from .rosenbrock import FlowModel, RosenbrockW, fraction_realised, output_error_norm
 
 _SOLVER = "a diffrax solver (e.g. trajrep.RosenbrockW() or diffrax.Tsit5())"
 
@@ -297,14 +297,16 @@ class ThetaFlow(AbstractSolver):
         # scale-free, and it stays in proportion on a zero-residual problem
         # (where ||alpha||^2 ~ e_T) but dominates as ||alpha|| -> 0 at e* > 0.
         s = lin0.gram.shape[0]
-        return self.damping * jnp.trace(lin0.gram) / (s * jnp.sum(lin0.errors))
+        c_eps = self.damping * jnp.trace(lin0.gram) / (s * jnp.sum(lin0.errors))
+        # A start at an exact solution (e_T(0) = 0 exactly) has no scale: no damping.
+        return jnp.where(jnp.isfinite(c_eps), c_eps, 0.0)
 
     def realised_rate(self, lin: Linearisation, eps2) -> Array:
         """``rho``: the fraction of ``γ`` that the damped flow realises at ``lin``."""
         s = lin.gram.shape[0]
         e = lin.errors
         fall = lin.gram @ jnp.linalg.solve(lin.gram + eps2 * jnp.eye(s, dtype=e.dtype), e)
-        return jnp.sum(fall) / jnp.sum(e)
+        return fraction_realised(fall, e)
 
     def run(self, problem: Problem, p0: Array) -> Solution:
         if self.linearly_implicit:
@@ -423,7 +425,6 @@ class ThetaFlow(AbstractSolver):
         target = self.target(problem, e0)
         done0 = e0 <= target  # e.g. a start at the exact solution: no step to take
         c_eps = self._eps2_per_error(lin0)
-        c_eps = jnp.where(jnp.isfinite(c_eps), c_eps, 0.0)
         checking = self.grid_tolerance is not None and self.stop_rules
         model = FlowModel(
             problem,
