@@ -15,7 +15,10 @@ pose to reach. :class:`Constraints` states them on trajrep's grid, in
 
 Infinite bounds are no constraint; which entries are finite is fixed when the
 constraints are built (their values may then be traced, e.g. batched), so that
-the number of inequality rows per node is static.
+the number of inequality rows per node is static. :meth:`Constraints.check`, which
+every entry point runs, checks the fields again (``equinox.tree_at`` skips
+``__init__``): a bound made finite or infinite after construction, a NaN, a bad
+obstacle or goal is an error, never a constraint silently dropped.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_real_array, check_int, is_concrete
+from ._checks import as_real_array, check_int, is_concrete, recheck
 
 
 def _real(name: str, x):
@@ -89,11 +92,7 @@ class Circle(AbstractObstacle):
 
     def __check_init__(self):
         c = as_real_array("Circle center", self.center)
-        if c is not None and c.ndim == 2:
-            for row in c:
-                _check_region(self, "Circle", row)
-        else:
-            _check_region(self, "Circle", self.center)
+        _check_region(self, "Circle", self.center, stacked=c is not None and c.ndim == 2)
         r = as_real_array("Circle radius", self.radius)
         if r is not None:
             if r.shape not in ((), (self.num_rows,)):
@@ -157,7 +156,8 @@ class Box(AbstractObstacle):
         return 1.0 - jnp.sum(x**self.power)
 
 
-def _check_region(obstacle, name, center) -> None:
+def _check_region(obstacle, name, center, stacked: bool = False) -> None:
+    """The indices, and the center's shape and finiteness (``stacked``: one center a row)."""
     idx = obstacle.indices
     if (
         not isinstance(idx, tuple)
@@ -167,26 +167,30 @@ def _check_region(obstacle, name, center) -> None:
         raise TypeError(f"{name} indices must be a tuple of state indices >= 0; got {idx!r}")
     c = as_real_array(f"{name} center", center)
     if c is not None:
-        if c.shape != (len(idx),):
+        shape = c.shape[1:] if stacked else c.shape
+        if shape != (len(idx),):
             raise ValueError(
                 f"{name} center must have shape ({len(idx)},) (one per index in indices={idx}); "
-                f"got shape {c.shape}"
+                f"got shape {shape}"
             )
-        if not np.all(np.isfinite(c)):
-            raise ValueError(f"{name} center must be finite; got {c.tolist()}")
+        rows = np.reshape(c, (-1, len(idx)))
+        bad = np.flatnonzero(~np.all(np.isfinite(rows), axis=1))
+        if bad.size:
+            raise ValueError(f"{name} center must be finite; got {rows[bad[0]].tolist()}")
 
 
-def _finite_indices(name: str, x, size: int, sign: float) -> tuple[tuple[int, ...], Array]:
-    """The indices of the finite entries of a bound, and the bound as a ``(size,)`` array."""
-    if x is None:
-        return (), jnp.full((size,), sign * np.inf)
-    if not is_concrete(x):
-        raise TypeError(
-            f"{name} must be concrete when Constraints are built (which entries are finite "
-            "fixes the constraints); build them outside jax.jit / jax.vmap and change the "
-            "values with equinox.tree_at"
-        )
-    a = as_real_array(name, x)
+_BOUNDS = (
+    # (field, which dimension, sign of "no bound", its layout field)
+    ("u_lower", "control_dim", -1.0, "_u_lower_idx"),
+    ("u_upper", "control_dim", 1.0, "_u_upper_idx"),
+    ("q_lower", "state_dim", -1.0, "_q_lower_idx"),
+    ("q_upper", "state_dim", 1.0, "_q_upper_idx"),
+)
+
+
+def _bound_values(name: str, a: np.ndarray, size: int, sign: float) -> np.ndarray:
+    """A concrete bound as a ``(size,)`` float array: a scalar or ``(size,)``, no NaN, no
+    infinity of the wrong sign (``sign``: that of the infinity that means no bound)."""
     try:
         a = np.broadcast_to(a, (size,)).astype(float)
     except ValueError:
@@ -200,6 +204,20 @@ def _finite_indices(name: str, x, size: int, sign: float) -> tuple[tuple[int, ..
         raise ValueError(
             f"{name} must not contain {which} (no point satisfies it); got {a.tolist()}"
         )
+    return a
+
+
+def _finite_indices(name: str, x, size: int, sign: float) -> tuple[tuple[int, ...], Array]:
+    """The indices of the finite entries of a bound, and the bound as a ``(size,)`` array."""
+    if x is None:
+        return (), jnp.full((size,), sign * np.inf)
+    if not is_concrete(x):
+        raise TypeError(
+            f"{name} must be concrete when Constraints are built (which entries are finite "
+            "fixes the constraints); build them outside jax.jit / jax.vmap and change the "
+            "values with equinox.tree_at"
+        )
+    a = _bound_values(name, as_real_array(name, x), size, sign)
     return tuple(int(i) for i in np.flatnonzero(np.isfinite(a))), jnp.asarray(a)
 
 
@@ -304,11 +322,48 @@ class Constraints(eqx.Module):
     # --- checks --------------------------------------------------------------------------
 
     def check(self) -> None:
-        """The bounds' order and the obstacles' kinds and indices (skips traced values)."""
+        """Every field against the layout fixed at construction, the bounds' order, the
+        obstacles (their own checks too), the path function and the goal; skips traced
+        values.
+
+        ``equinox.tree_at`` builds a changed copy without ``__init__``; the entry points
+        call this (through :meth:`trajrep.Problem.check`) so that the copy gets the same
+        errors as a fresh one, and a bound made finite or infinite after construction
+        (which would change the rows) is an error instead of a constraint left out.
+        """
+        self._check_layout()
+        for name, dim, sign, layout in _BOUNDS:
+            size = getattr(self, dim)
+            x = getattr(self, name)
+            shape = jnp.shape(x)
+            if shape not in ((), (size,)):
+                letter = "m" if dim == "control_dim" else "n"
+                raise ValueError(
+                    f"{name} must be a scalar or have shape ({size},) ({dim} {letter}); got "
+                    f"shape {shape}"
+                )
+            a = as_real_array(name, x)
+            if a is None:
+                continue
+            a = _bound_values(name, a, size, sign)
+            finite = np.isfinite(a)
+            expected = np.zeros(size, bool)
+            expected[list(getattr(self, layout))] = True
+            changed = np.flatnonzero(finite != expected)
+            if changed.size:
+                i = int(changed[0])
+                made = "finite" if finite[i] else "infinite"
+                raise ValueError(
+                    f"{name}[{i}] was made {made} after construction ({name}[{i}] = {a[i]}); "
+                    "which bounds are finite fixes the constraint rows when Constraints are "
+                    f"built: build a new trajrep.Constraints(...) with this {name}"
+                )
         for lo, hi, name in (("u_lower", "u_upper", "u"), ("q_lower", "q_upper", "q")):
             a, b = getattr(self, lo), getattr(self, hi)
             if is_concrete((a, b)):
-                a, b = np.asarray(a), np.asarray(b)
+                size = self.control_dim if name == "u" else self.state_dim
+                a = np.broadcast_to(np.asarray(a, float), (size,))
+                b = np.broadcast_to(np.asarray(b, float), (size,))
                 bad = np.flatnonzero(a > b)
                 if bad.size:
                     i = int(bad[0])
@@ -316,17 +371,79 @@ class Constraints(eqx.Module):
                         f"{lo} must be <= {hi}; got {lo}[{i}] = {a[i]} > {hi}[{i}] = {b[i]} "
                         f"(no {name} satisfies both)"
                     )
+        if not isinstance(self.obstacles, tuple):
+            raise TypeError(
+                "obstacles must be a tuple of trajrep obstacles; got "
+                f"{type(self.obstacles).__name__}"
+            )
         for i, ob in enumerate(self.obstacles):
             if not isinstance(ob, AbstractObstacle):
                 raise TypeError(
                     f"obstacles[{i}] must be a trajrep obstacle (trajrep.Circle, trajrep.Box); "
                     f"got {type(ob).__name__}"
                 )
+            try:
+                recheck(ob)
+            except (TypeError, ValueError) as err:
+                raise type(err)(f"obstacles[{i}]: {err}") from err
             if max(ob.indices) >= self.state_dim:
                 raise ValueError(
                     f"obstacles[{i}] uses state indices {ob.indices}, but the state has "
                     f"n={self.state_dim} components"
                 )
+        if self.path is not None and not callable(self.path):
+            raise TypeError(f"path must be a function c(q, u, t) -> (p,); got {self.path!r}")
+        self._check_goal()
+
+    def _check_layout(self) -> None:
+        """The static fields (dimensions, finite-bound rows, goal indices) are consistent."""
+        n, m = self.state_dim, self.control_dim
+        for dim, value in (("state_dim", n), ("control_dim", m)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"Constraints {dim} must be an int >= 1; got {value!r}")
+        for name, dim, _, layout in _BOUNDS:
+            size, idx = getattr(self, dim), getattr(self, layout)
+            if not isinstance(idx, tuple) or not all(
+                isinstance(i, int) and 0 <= i < size for i in idx
+            ):
+                raise ValueError(
+                    f"Constraints {layout} must be a tuple of indices in [0, {size}) (the "
+                    f"finite entries of {name}, fixed at construction); got {idx!r}"
+                )
+        idx = self.goal_indices
+        if (
+            not isinstance(idx, tuple)
+            or not all(isinstance(i, int) and not isinstance(i, bool) for i in idx)
+            or not all(0 <= i < n for i in idx)
+            or len(set(idx)) != len(idx)
+        ):
+            raise ValueError(
+                f"goal_indices must be distinct state indices in [0, {n}); got {idx!r}"
+            )
+
+    def _check_goal(self) -> None:
+        n = self.state_dim
+        if self.goal is None:
+            if self.goal_indices:
+                raise ValueError(
+                    f"goal is None, but goal_indices = {self.goal_indices} (fixed when the "
+                    "Constraints were built); build a new trajrep.Constraints(...) without a goal"
+                )
+            return
+        if not self.goal_indices:
+            raise ValueError(
+                "goal was set after construction, on Constraints built without a goal "
+                "(goal_indices = (), fixed at construction: the goal would be ignored); build a "
+                "new trajrep.Constraints(..., goal=...)"
+            )
+        shape = jnp.shape(self.goal)
+        if shape != (n,):
+            raise ValueError(f"goal must have shape ({n},) (state_dim n); got shape {shape}")
+        g = as_real_array("goal", self.goal)
+        if g is not None and not np.all(np.isfinite(g[list(self.goal_indices)])):
+            raise ValueError(
+                f"goal must be finite at goal_indices {self.goal_indices}; got {g.tolist()}"
+            )
 
     def check_problem(self, system, q0, u0, grid, dtype) -> None:
         """Check against the problem: dimensions, the path function's shape, ``q0`` and the
@@ -374,16 +491,22 @@ class Constraints(eqx.Module):
     def node_values(self, q: Array, u: Array, t: Array) -> Array:
         """All inequality rows at one node, ``(num_rows,)``, feasible where ``<= 0``:
         control bounds, then state bounds and obstacles, then the path function."""
+        u_lo, u_hi, q_lo, q_hi = (self._bound(name) for name, *_ in _BOUNDS)
         rows = [
-            u[_ix(self._u_upper_idx)] - self.u_upper[_ix(self._u_upper_idx)],
-            self.u_lower[_ix(self._u_lower_idx)] - u[_ix(self._u_lower_idx)],
-            q[_ix(self._q_upper_idx)] - self.q_upper[_ix(self._q_upper_idx)],
-            self.q_lower[_ix(self._q_lower_idx)] - q[_ix(self._q_lower_idx)],
+            u[_ix(self._u_upper_idx)] - u_hi[_ix(self._u_upper_idx)],
+            u_lo[_ix(self._u_lower_idx)] - u[_ix(self._u_lower_idx)],
+            q[_ix(self._q_upper_idx)] - q_hi[_ix(self._q_upper_idx)],
+            q_lo[_ix(self._q_lower_idx)] - q[_ix(self._q_lower_idx)],
         ]
         rows += [ob(q) for ob in self.obstacles]
         if self.path is not None:
             rows.append(jnp.reshape(self.path(q, u, t), (-1,)))
         return jnp.concatenate([jnp.asarray(r, q.dtype) for r in rows])
+
+    def _bound(self, name: str) -> Array:
+        """The bound ``name`` as a ``(size,)`` array (a scalar set by ``tree_at`` broadcast)."""
+        size = self.control_dim if name[0] == "u" else self.state_dim
+        return jnp.broadcast_to(jnp.asarray(getattr(self, name)), (size,))
 
     def node_mask(self, num_rows: int) -> np.ndarray:
         """Which rows exist at node 0 (``q_0`` is given, its state-only rows are not
@@ -405,11 +528,15 @@ class Constraints(eqx.Module):
         if self.goal is None:
             return jnp.zeros((0,), q_final.dtype)
         idx = _ix(self.goal_indices)
-        return q_final[idx] - self.goal[idx]
+        return q_final[idx] - jnp.asarray(self.goal)[idx]
 
     def violations(self, states: Array, controls: Array, ts: Array) -> dict[str, Array]:
         """The largest violation of each kind: ``control``, ``state`` (bounds and obstacles),
-        ``path`` and ``terminal`` (absolute, in the constraints' own units; 0 if none)."""
+        ``path`` and ``terminal`` (absolute, in the constraints' own units; 0 if none).
+
+        Runs :meth:`check` first: constraints changed with ``equinox.tree_at`` into a
+        state their rows no longer describe raise instead of reporting nothing."""
+        self.check()
         c = self.values(states, controls, ts)
         nc, ns = self.num_control_rows, self.num_state_rows
         pos = jnp.maximum(c, 0.0)
@@ -432,7 +559,9 @@ def _ix(idx: tuple[int, ...]) -> np.ndarray:
 def _check_point(cons: Constraints, what: str, q: np.ndarray, components) -> None:
     """``q`` (the initial state or the goal) inside the state bounds and outside the
     obstacles (only the ``components`` that are fixed)."""
-    lo, hi = np.asarray(cons.q_lower), np.asarray(cons.q_upper)
+    n = cons.state_dim
+    lo = np.broadcast_to(np.asarray(cons.q_lower, float), (n,))
+    hi = np.broadcast_to(np.asarray(cons.q_upper, float), (n,))
     for i in components:
         if not lo[i] <= q[i] <= hi[i]:
             raise ValueError(
