@@ -349,3 +349,11 @@ def test_a_nan_goal_is_rejected_at_construction():
         trajrep.Constraints(Unicycle(), goal=[np.nan, 0.0, 0.0], goal_indices=(0,))
     # Outside goal_indices the goal is ignored, so it need not be finite there.
     trajrep.Constraints(Unicycle(), goal=[1.0, 0.0, np.nan], goal_indices=(0, 1))
+
+
+def test_an_obstacle_changed_by_tree_at_is_checked_when_constraints_are_built():
+    bad = eqx.tree_at(lambda c: c.radius, trajrep.Circle(jnp.zeros(2), 1.0), jnp.asarray(-1.0))
+    with pytest.raises(ValueError, match=re.escape(
+        "obstacles[0]: Circle radius must be a finite number > 0; got -1.0"
+    )):  # fmt: skip
+        trajrep.Constraints(Unicycle(), obstacles=[bad])
