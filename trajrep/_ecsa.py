@@ -27,6 +27,13 @@ constraint not yet violated, have no gradient and stay at zero only as long as
 the flow keeps them there). The flow does not minimise the original cost: it
 finds a feasible control that reaches the goal, the ECSA motion-planning
 problem. Path constraints that involve the control are not supported.
+
+The route succeeds only where it reaches that point: a stop of the flow that counts as
+success (converged, saturated, unresolved) ends ``infeasible`` (:attr:`StopReason.UNMET`)
+unless every goal residual ``|q_i(T) - goal_i|`` and every state-bound and obstacle value
+``max(0, c_j(q_k))`` at the nodes ``k = 1..N`` is at most ``tolerance``
+(:func:`extend_problem`'s, in the constraints' own units), so that ``throw=True`` raises
+on a goal out of reach instead of returning a plateau.
 """
 
 from __future__ import annotations
@@ -39,11 +46,28 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._checks import check_instance, check_positive, is_concrete, once_per_object
 from ._constraints import Constraints, _ix
 from ._control import AbstractControl, SampledControl
 from ._problem import Problem
+from ._solution import StopReason, successful_reason
 from ._system import ControlAffineSystem
 from ._task import VectorTaskMap
+
+DEFAULT_TOLERANCE = 1e-6
+"""The default ``tolerance`` of :func:`extend_problem`: the largest goal residual and
+constraint violation (in the constraints' own units) that counts as met."""
+
+
+def _tolerance(x):
+    """A concrete number as a float64 NumPy array (a leaf); anything else as it is, for
+    the check to name."""
+    if isinstance(x, jax.Array) or isinstance(x, bool | str) or not is_concrete(x):
+        return x
+    try:
+        return np.asarray(x, np.float64)
+    except (TypeError, ValueError):
+        return x
 
 
 class ExtendedSystem(ControlAffineSystem):
@@ -54,10 +78,25 @@ class ExtendedSystem(ControlAffineSystem):
     Attributes:
         base: the original system.
         constraints: its constraints.
+        tolerance: the largest goal residual and state-row violation at which a
+            successful stop of a solve counts as having met them (:meth:`stop_reason`).
     """
 
     base: ControlAffineSystem
     constraints: Constraints
+    # An array, not a Python float: another tolerance is another value of the same
+    # compiled program.
+    tolerance: Array = eqx.field(default=DEFAULT_TOLERANCE, converter=_tolerance)
+
+    def __check_init__(self):
+        check_instance(
+            "ExtendedSystem base", self.base, ControlAffineSystem, "a trajrep.ControlAffineSystem"
+        )
+        check_instance(
+            "ExtendedSystem constraints", self.constraints, Constraints, "trajrep.Constraints"
+        )
+        self.constraints.check()
+        check_positive("tolerance", self.tolerance)
 
     @property
     def state_dim(self) -> int:
@@ -87,6 +126,24 @@ class ExtendedSystem(ControlAffineSystem):
     def output(self, q):
         goal = q[_ix(self.constraints.goal_indices)]
         return jnp.concatenate([goal, self.violations(q)])
+
+    def worst_violation(self, states: Array) -> Array:
+        """The largest goal residual ``|q_i(T) - goal_i|`` and state-row violation
+        ``max(0, c_j(q_k))`` over the nodes ``k = 1..N`` (``q_0`` is given), a scalar."""
+        goal = jnp.abs(self.constraints.terminal(states[-1]))
+        rows = jax.vmap(self.violations)(states[1:])
+        return jnp.maximum(jnp.max(goal, initial=0.0), jnp.max(rows, initial=0.0))
+
+    def stop_reason(self, states: Array, reason: Array) -> Array:
+        """``reason``, or :attr:`StopReason.UNMET` where it is a successful stop but the
+        goal or a constraint is missed by more than ``tolerance`` (NaN: missed).
+
+        :func:`trajrep.solve` asks the system for this when it builds the solution: the
+        flow's own stop rules judge the decay of ``e_T``, which plateaus as readily at an
+        unreachable goal as it vanishes at a reachable one."""
+        met = self.worst_violation(states) <= self.tolerance
+        unmet = successful_reason(reason) & ~met
+        return jnp.where(unmet, StopReason.UNMET, reason).astype(jnp.asarray(reason).dtype)
 
 
 class BoxedControl(AbstractControl):
@@ -155,24 +212,44 @@ class ExtendedTaskMap(VectorTaskMap):
 
 
 def extend_problem(
-    problem: Problem, *, goal_weight: float = 1.0, violation_weight: float | None = None
+    problem: Problem,
+    *,
+    goal_weight: float = 1.0,
+    violation_weight: float | None = None,
+    tolerance: float = DEFAULT_TOLERANCE,
 ) -> Problem:
     """The ECSA extended problem of a constrained ``problem``, to solve by :class:`ThetaFlow`.
 
     Args:
         problem: a problem with :class:`~trajrep.Constraints` (control bounds: both sides
             finite or neither, per channel; no path function).
-        goal_weight: ``w_g`` of the goal components.
-        violation_weight: ``w_v`` of the violation components; default ``N / T``, so that
-            a component is half the sum of squared violations over the nodes (trapezoid
-            pattern).
+        goal_weight: ``w_g`` of the goal components, a finite number > 0.
+        violation_weight: ``w_v`` of the violation components, a finite number > 0;
+            default ``N / T``, so that a component is half the sum of squared violations
+            over the nodes (trapezoid pattern).
+        tolerance: a finite number > 0 (default ``1e-6``): a solve of the extended problem
+            succeeds only if every goal residual ``|q_i(T) - goal_i|`` and every
+            state-bound and obstacle value ``max(0, c_j(q_k))``, ``k = 1..N``, is at most
+            this (in the constraints' own units: metres for a bound on a position, m² for
+            a :class:`Circle`); otherwise a successful stop of the flow ends
+            ``infeasible`` (:attr:`StopReason.UNMET`).
 
     Returns:
         An unconstrained :class:`~trajrep.Problem` on :class:`ExtendedSystem` with
         :class:`ExtendedTaskMap` and a :class:`BoxedControl`; its initial control is the
         original one (clipped strictly inside the bounds). A solution's ``controls``
         are the original problem's control samples.
+
+    Raises:
+        TypeError, ValueError: an argument of the wrong kind or value, naming it, or a
+            problem the route cannot extend, saying why.
     """
+    if not isinstance(problem, Problem):
+        raise TypeError(f"problem must be a trajrep.Problem; got {type(problem).__name__}")
+    check_positive("goal_weight", goal_weight)
+    check_positive("violation_weight", violation_weight, optional="N / T")
+    check_positive("tolerance", tolerance)
+    once_per_object(Problem.check, problem)
     cons = problem.constraints
     if cons is None:
         raise ValueError("extend_problem needs a problem with constraints (problem.constraints)")
@@ -201,7 +278,7 @@ def extend_problem(
             "have equal bounds"
         )
     control = BoxedControl(jnp.asarray(0.5 * (lo + hi)), jnp.asarray(0.5 * (hi - lo)), bounded)
-    system = ExtendedSystem(problem.system, cons)
+    system = ExtendedSystem(problem.system, cons, tolerance)
     ne, nv = len(cons.goal_indices), cons.num_state_rows
     if ne + nv == 0:
         raise ValueError(

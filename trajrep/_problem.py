@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_real_array, check_finite, check_number, is_concrete
+from ._checks import as_real_array, check_finite, check_number, is_concrete, recheck
 from ._constraints import Constraints
 from ._control import AbstractControl, SampledControl
 from ._grid import TimeGrid
@@ -106,6 +106,9 @@ class Problem(eqx.Module):
         """
         system, grid = self.system, self.grid
         _check_parts(system, self.task, self.control)
+        # The system's own checks (e.g. the ECSA extended system's constraints), which
+        # equinox.tree_at skips.
+        recheck(system)
         n, m = system.state_dim, system.control_dim
         name = type(system).__name__
         if jnp.shape(self.q0) != (n,):

@@ -39,7 +39,8 @@ class Status(enum.IntEnum):
     INFEASIBLE = 7
     """A constrained solve converged to a point that violates the constraints, where no
     step lowers the violation any more (a local minimiser of the infeasibility): the
-    problem is infeasible, or locally so from this start."""
+    problem is infeasible, or locally so from this start. (The ECSA route: its flow
+    stopped with the goal or a constraint missed, :attr:`StopReason.UNMET`.)"""
 
     @property
     def message(self) -> str:
@@ -84,6 +85,7 @@ class StopReason(enum.IntEnum):
     GRID = 14
     KKT = 15
     INFEASIBLE = 16
+    UNMET = 17
 
     @property
     def status(self) -> Status:
@@ -147,6 +149,12 @@ _REASONS = {
         "the constraints stay violated: no step lowers the violation, or the elastic "
         "goal's optimum misses the goal (a stationary point of the infeasibility)",
     ),
+    StopReason.UNMET: (
+        Status.INFEASIBLE,
+        "the flow on the extended (ECSA) problem stopped with the goal or a constraint "
+        "missed by more than extend_problem's tolerance (out of reach, or locally so; or a "
+        "flow target looser than the tolerance)",
+    ),
 }
 
 RUNNING = -1
@@ -156,6 +164,13 @@ RUNNING = -1
 def status_of(reason: Array) -> Array:
     """The :class:`Status` codes of :class:`StopReason` codes (traceable)."""
     table = np.asarray([_REASONS[r][0] for r in StopReason], dtype=np.int32)
+    return jax.numpy.asarray(table)[reason]
+
+
+def successful_reason(reason: Array) -> Array:
+    """Whether :class:`StopReason` codes end successfully (their status's
+    :attr:`Status.successful`; traceable)."""
+    table = np.asarray([_REASONS[r][0].successful for r in StopReason])
     return jax.numpy.asarray(table)[reason]
 
 
@@ -266,12 +281,18 @@ def build_solution(problem, p: Array, errors: Array, states: Array, **fields) ->
     """Assemble a :class:`Solution` from the final control ``p``, its errors ``e_T``
     (penalty included) and states; ``fields`` give the rest (the record of the solve).
 
-    ``status`` is derived from ``reason`` when not given.
+    ``status`` is derived from ``reason`` when not given. A system with a
+    ``stop_reason(states, reason)`` method has the last word on the reason first: the
+    ECSA extended system (:class:`~trajrep.ExtendedSystem`) turns a successful stop
+    with the goal or a constraint missed into :attr:`StopReason.UNMET`.
     """
     grid = problem.grid
     outputs = jax.vmap(problem.system.output)(states)
     desired = jax.vmap(problem.task.desired)(grid.ts)
     if "status" not in fields:
+        stop_reason = getattr(problem.system, "stop_reason", None)
+        if stop_reason is not None:
+            fields["reason"] = stop_reason(states, fields["reason"])
         fields["status"] = status_of(fields["reason"])
     return Solution(
         control=p,
