@@ -1,18 +1,27 @@
 """The applications' process setup and the compilation cache (each case in a fresh process:
 they change process-wide settings, which the library itself never does)."""
 
+import hashlib
 import json
 import os
+import pathlib
+import pickle
+import re
 import subprocess
 import sys
 import textwrap
+import threading
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import trajrep
-from trajrep._exported import SUFFIX, ProgramStore
+from trajrep._cache import CacheDirectoryError
+from trajrep._exported import SUFFIX, ProgramStore, write_atomically
+from trajrep.systems import Unicycle
 
 SCRIPT = textwrap.dedent(
     """
@@ -101,16 +110,28 @@ def test_enable_compilation_cache_rejects_a_file(tmp_path):
 
 # ------------------------------------------------------------- the stored programs
 
-TRACED: list[str] = []
+
+class TraceLog:
+    """The names of the functions traced. Printed without its contents, which is what the
+    store's key sees of it (a list would be keyed by value: every trace would change it)."""
+
+    def __init__(self):
+        self.names: list[str] = []
+
+    def __repr__(self):
+        return "TraceLog()"
+
+
+TRACED = TraceLog()
 
 
 def counted_solve(problem, solver):
-    TRACED.append("solve")  # once per trace
+    TRACED.names.append("solve")  # once per trace
     return trajrep.solve(problem, solver)
 
 
 def affine(x, scale, *, shift):
-    TRACED.append("affine")
+    TRACED.names.append("affine")
     return {"y": scale * x + shift, "n": x.shape[0]}
 
 
@@ -122,21 +143,34 @@ def small_problem():
     return sim.problem, trajrep.GaussNewton()
 
 
-def test_a_stored_solve_is_the_solve_and_is_loaded_without_tracing(tmp_path, small_problem):
+def assert_bitwise_equal(a, b):
+    leaves_a, tree_a = jax.tree_util.tree_flatten(a)
+    leaves_b, tree_b = jax.tree_util.tree_flatten(b)
+    assert tree_a == tree_b
+    for x, y in zip(leaves_a, leaves_b, strict=True):
+        if eqx.is_array(x):
+            assert x.dtype == y.dtype and x.shape == y.shape
+            assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+        else:
+            assert x == y
+
+
+def test_a_stored_solve_is_bitwise_the_solve_and_is_loaded_without_tracing(tmp_path, small_problem):
+    # No cache may change an answer: exported, loaded and not stored, the same bits.
     problem, solver = small_problem
-    TRACED.clear()
-    stored = ProgramStore(tmp_path).call(counted_solve, problem, solver)
-    assert TRACED == ["solve"]
-    assert sorted(p.suffix for p in tmp_path.iterdir()) == [SUFFIX, ".out"]
+    TRACED.names.clear()
+    first = ProgramStore(tmp_path)
+    stored = first.call(counted_solve, problem, solver)
+    assert TRACED.names == ["solve"] and first.counts == {"exported": 1}
+    assert [p.suffix for p in tmp_path.iterdir()] == [SUFFIX]  # one file, no pickle beside
     # A new store on the same directory (as a new process has) loads it: no trace.
-    loaded = ProgramStore(tmp_path).call(counted_solve, problem, solver)
-    assert TRACED == ["solve"]
+    second = ProgramStore(tmp_path)
+    loaded = second.call(counted_solve, problem, solver)
+    assert TRACED.names == ["solve"] and second.counts == {"loaded": 1}
     direct = trajrep.solve(problem, solver)
     for sol in (stored, loaded):
         assert type(sol) is trajrep.Solution and sol.progress_label == direct.progress_label
-        assert int(sol.status) == int(direct.status) and int(sol.reason) == int(direct.reason)
-        np.testing.assert_allclose(sol.control, direct.control, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(sol.error_history, direct.error_history, rtol=1e-12)
+        assert_bitwise_equal(sol, direct)
 
 
 def test_the_key_follows_shapes_dtypes_and_static_values(tmp_path):
@@ -159,20 +193,256 @@ def test_the_key_follows_shapes_dtypes_and_static_values(tmp_path):
     assert key(x, 2.0, shift=object()) is None
 
 
+DRIFT_GAIN = 0.5
+
+
+def drift_helper(q):
+    return DRIFT_GAIN * jnp.ones_like(q)
+
+
+def with_system(problem, system):
+    return eqx.tree_at(lambda p: p.system, problem, system)
+
+
+def test_the_key_follows_the_code_of_the_users_classes(tmp_path, small_problem, monkeypatch):
+    # The same class name and fields each time: only the code differs.
+    problem, solver = small_problem
+    store = ProgramStore(tmp_path)
+
+    def key(system):
+        return store.key(trajrep.solve, (with_system(problem, system), solver), {})
+
+    class Mine(Unicycle):
+        def drift(self, q):
+            return jnp.zeros_like(q)
+
+    base = key(Mine())
+    assert base is not None and base != key(Unicycle())
+
+    class Mine(Unicycle):  # the same code again: the same key (another process finds it)
+        def drift(self, q):
+            return jnp.zeros_like(q)
+
+    assert key(Mine()) == base
+
+    class Mine(Unicycle):  # other code
+        def drift(self, q):
+            return 0 * q
+
+    other_code = key(Mine())
+
+    class Mine(Unicycle):  # a constant changed
+        def drift(self, q):
+            return jnp.zeros_like(q) + 1e-9
+
+    constant = key(Mine())
+    gain = 0.25
+
+    class Mine(Unicycle):  # a closure's variable
+        def drift(self, q):
+            return gain * q
+
+    closure = key(Mine())
+    gain = 0.5
+    closure_changed = key(Mine())
+
+    class Mine(Unicycle):  # a module-level helper, and the global it reads
+        def drift(self, q):
+            return drift_helper(q)
+
+    helper = key(Mine())
+    monkeypatch.setattr(sys.modules[__name__], "DRIFT_GAIN", 0.75)
+    global_changed = key(Mine())
+    # A global without a stable description: no key (an ordinary traced call).
+    monkeypatch.setattr(sys.modules[__name__], "DRIFT_GAIN", object())
+    assert key(Mine()) is None
+    monkeypatch.setattr(sys.modules[__name__], "drift_helper", lambda q: q)
+    helper_changed = key(Mine())
+    keys = [base, other_code, constant, closure, closure_changed, helper, global_changed]
+    keys.append(helper_changed)
+    assert len(set(keys)) == len(keys)
+
+
+def test_a_redefined_system_is_not_answered_by_the_old_program(tmp_path, small_problem):
+    problem, solver = small_problem
+
+    class Drifting(trajrep.ControlAffineSystem):
+        state_dim = 3
+        control_dim = 2
+
+        def drift(self, q):
+            return jnp.array([0.0, 0.0, 0.01])
+
+        def control_matrix(self, q):
+            return Unicycle().control_matrix(q)
+
+        def output(self, q):
+            return q
+
+    old = with_system(problem, Drifting())
+    store = ProgramStore(tmp_path)
+    old_sol = store.call(trajrep.solve, old, solver)
+    assert store.counts == {"exported": 1}
+
+    class Drifting(trajrep.ControlAffineSystem):  # the same name and fields, one constant
+        state_dim = 3
+        control_dim = 2
+
+        def drift(self, q):
+            return jnp.array([0.0, 0.0, 0.05])
+
+        def control_matrix(self, q):
+            return Unicycle().control_matrix(q)
+
+        def output(self, q):
+            return q
+
+    new = with_system(problem, Drifting())
+    # The names, fields and shapes (the tree structure's text) cannot tell the two apart.
+    assert str(jax.tree_util.tree_structure(new)) == str(jax.tree_util.tree_structure(old))
+    fresh = ProgramStore(tmp_path)  # as the next process
+    new_sol = fresh.call(trajrep.solve, new, solver)
+    assert fresh.counts == {"exported": 1}  # not loaded: the old file is not this program
+    store.call(trajrep.solve, new, solver)  # the first store: the file the second wrote
+    assert store.counts == {"exported": 1, "loaded": 1}
+    assert len(list(tmp_path.glob("*" + SUFFIX))) == 2
+    assert_bitwise_equal(new_sol, trajrep.solve(new, solver))
+    assert not np.allclose(new_sol.control, old_sol.control, rtol=0, atol=1e-6)
+
+
+def _rewrite(path, structure=None, program=None):
+    """The stored file with its structure (JSON) or program replaced, its manifest valid."""
+    head, _, payload = path.read_bytes().partition(b"\n")
+    manifest = json.loads(head)
+    n = manifest["structure_bytes"]
+    structure = payload[:n] if structure is None else json.dumps(structure).encode()
+    program = payload[n:] if program is None else program
+    manifest.update(
+        structure_bytes=len(structure),
+        program_bytes=len(program),
+        sha256=hashlib.sha256(structure + program).hexdigest(),
+    )
+    return json.dumps(manifest).encode() + b"\n" + structure + program
+
+
+def _flip(data: bytes, at: int) -> bytes:
+    return data[:at] + bytes([data[at] ^ 0x10]) + data[at + 1 :]
+
+
+DAMAGES = {
+    "truncated": (lambda p, good: good[: len(good) // 2], "truncated"),
+    "a byte of the program": (lambda p, good: _flip(good, len(good) - 50), "sha256"),
+    "a byte of the manifest": (lambda p, good: _flip(good, 2), "manifest|format"),
+    "not a program": (lambda p, good: _rewrite(p, program=b"junk" * 100), "deserialise"),
+    "a function for a class": (
+        lambda p, good: _rewrite(p, structure=["module", "os", "system", []]),
+        "not a class",
+    ),
+    "the old format": (lambda p, good: good[good.index(b"\n") + 1 :], "manifest"),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGES)
+def test_a_damaged_file_is_deleted_with_a_warning_and_exported_anew(tmp_path, damage):
+    x = jnp.arange(3.0)
+    ProgramStore(tmp_path).call(affine, x, 2.0, shift=1.0)
+    (path,) = tmp_path.glob("*" + SUFFIX)
+    good = path.read_bytes()
+    make, reason = DAMAGES[damage]
+    path.write_bytes(make(path, good))
+    store = ProgramStore(tmp_path)
+    with pytest.warns(RuntimeWarning) as caught:
+        out = store.call(affine, x, 2.0, shift=1.0)
+    (warning,) = caught
+    message = str(warning.message)
+    assert str(path) in message and "\n" not in message
+    assert re.search(reason, message), message
+    np.testing.assert_array_equal(out["y"], 2.0 * x + 1.0)
+    assert out["n"] == 3 and store.counts == {"dropped": 1, "exported": 1}
+    # Rewritten whole: the next store loads it.
+    again = ProgramStore(tmp_path)
+    np.testing.assert_array_equal(again.call(affine, x, 2.0, shift=1.0)["y"], out["y"])
+    assert again.counts == {"loaded": 1}
+
+
+class Payload:
+    """Creates ``marker`` when unpickled."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_nothing_stored_is_unpickled(tmp_path):
+    x = jnp.arange(3.0)
+    ProgramStore(tmp_path).call(affine, x, 2.0, shift=1.0)
+    (path,) = tmp_path.glob("*" + SUFFIX)
+    marker = tmp_path / "unpickled"
+    payload = pickle.dumps(Payload(marker))
+    # Where the output's structure was once pickled: never read.
+    path.with_suffix(".out").write_bytes(payload)
+    store = ProgramStore(tmp_path)
+    out = store.call(affine, x, 2.0, shift=1.0)
+    assert store.counts == {"loaded": 1} and out["n"] == 3
+    # In place of the structure (a valid manifest): not a structure of this program.
+    path.write_bytes(_rewrite(path, structure=["value", payload.decode("latin-1")]))
+    store = ProgramStore(tmp_path)
+    with pytest.warns(RuntimeWarning, match="structure"):
+        out = store.call(affine, x, 2.0, shift=1.0)
+    np.testing.assert_array_equal(out["y"], 2.0 * x + 1.0)
+    assert not marker.exists()
+    pickle.loads(payload)  # the payload would have run
+    assert marker.exists()
+
+
 def test_the_stored_call_falls_back_and_refuses_closures(tmp_path):
     x = jnp.arange(3.0)
-    TRACED.clear()
+    TRACED.names.clear()
     out = ProgramStore(tmp_path).call(affine, x, 2.0, shift=1.0)
     np.testing.assert_array_equal(out["y"], 2.0 * x + 1.0)
-    assert out["n"] == 3 and TRACED == ["affine"]
-    # A damaged file: exported again (traced once more), the same result.
-    for path in tmp_path.glob("*" + SUFFIX):
-        path.write_bytes(b"not a program")
-    again = ProgramStore(tmp_path).call(affine, x, 2.0, shift=1.0)
-    np.testing.assert_array_equal(again["y"], out["y"])
-    assert TRACED == ["affine", "affine"]
+    assert out["n"] == 3 and TRACED.names == ["affine"]
     with pytest.raises(TypeError, match="fn must be a module-level function"):
         ProgramStore(tmp_path).call(lambda v: affine(v, 2.0, shift=x), x)
+    # Not storable: an ordinary call, counted as one.
+    store = ProgramStore(tmp_path)
+    out = store.call(affine, x, 2.0, shift=Unprintable(1.0))
+    np.testing.assert_array_equal(out["y"], 2.0 * x + 1.0)
+    assert store.counts == {"traced": 1} and TRACED.names == ["affine", "affine"]
+
+
+class Unprintable(float):
+    """A float printed with its address: no stable key."""
+
+    __repr__ = object.__repr__
+
+
+def test_racing_writers_never_leave_a_partial_file(tmp_path):
+    path = tmp_path / ("entry" + SUFFIX)
+    versions = [bytes([i]) * (300_000 + 7_000 * i) for i in (1, 2)]
+    stop, seen = threading.Event(), []
+
+    def write(data):
+        for _ in range(40):
+            write_atomically(path, data)
+
+    def read():
+        while not stop.is_set():
+            if path.exists():
+                seen.append(path.read_bytes() in versions)
+
+    reader = threading.Thread(target=read)
+    writers = [threading.Thread(target=write, args=(v,)) for v in versions]
+    reader.start()
+    for w in writers:
+        w.start()
+    for w in writers:
+        w.join()
+    stop.set()
+    reader.join()
+    assert seen and all(seen)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file left
 
 
 def test_the_key_is_the_same_in_another_process(tmp_path, small_problem):
@@ -187,10 +457,29 @@ def test_the_key_is_the_same_in_another_process(tmp_path, small_problem):
         print(ProgramStore(".").key(trajrep.solve, (sim.problem, trajrep.GaussNewton()), {}))
         """
     )
+    env = {**os.environ, "PYTHONPATH": str(pathlib.Path(trajrep.__file__).parents[1])}
     proc = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=300
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+        env=env,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     problem, solver = small_problem
     here = ProgramStore(tmp_path).key(trajrep.solve, (problem, solver), {})
     assert here is not None and proc.stdout.split()[-1] == here
+
+
+def test_an_unusable_cache_directory_is_named(tmp_path, monkeypatch):
+    file = tmp_path / "a_file"
+    file.write_text("")
+    for where, words in [(file, "got a file"), (file / "sub", "cannot write")]:
+        monkeypatch.setenv("TRAJREP_CACHE_DIR", str(where))
+        with pytest.raises(CacheDirectoryError) as info:
+            trajrep.enable_compilation_cache()
+        assert re.match(
+            f"TRAJREP_CACHE_DIR must be a (writable )?directory.*{words}", str(info.value)
+        )
+        assert str(where) in str(info.value)

@@ -77,6 +77,11 @@ def setup_application(*, cache: bool = True) -> ApplicationSetup:
     Args:
         cache: ``False`` (an application's ``--no-cache``) leaves the persistent
             compilation cache off; so does a set ``TRAJREP_NO_CACHE``.
+
+    Raises:
+        trajrep._cache.CacheDirectoryError: (a ``ValueError``) the cache directory
+            (``TRAJREP_CACHE_DIR`` or the default) is a file, or cannot be created or
+            written to; the ``trajrep`` command reports it as a usage error (exit status 2).
     """
     jax.config.update("jax_enable_x64", True)
     set_here = False

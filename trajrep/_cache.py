@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import tempfile
 
 import jax
 
@@ -47,6 +48,31 @@ def cache_disabled_by_environment() -> bool:
     return os.environ.get(ENV_OFF, "") not in ("", "0")
 
 
+class CacheDirectoryError(ValueError):
+    """The cache directory is not a writable directory (the message names it, and
+    ``$TRAJREP_CACHE_DIR`` when that is where it came from)."""
+
+
+def _check_directory(directory: pathlib.Path, source: str) -> None:
+    """Raise :class:`CacheDirectoryError` unless ``directory`` is (or can be created as) a
+    directory that this process can write to: the cache must not fail later, mid-solve."""
+    if directory.exists() and not directory.is_dir():
+        raise CacheDirectoryError(
+            f"{source} must be a directory for the compilation cache; got a file: {directory}"
+        )
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        # Permission bits say little (root ignores them; a read-only mount): try it.
+        with tempfile.TemporaryFile(dir=directory, prefix=".probe-"):
+            pass
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise CacheDirectoryError(
+            f"{source} must be a writable directory for the compilation cache; "
+            f"cannot write to {directory}: {reason}"
+        ) from err
+
+
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.Path:
     """Switch JAX's persistent compilation cache on for this process, in ``path``.
 
@@ -63,19 +89,15 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.P
         The directory in use.
 
     Raises:
-        ValueError: ``path`` exists and is not a directory, or cannot be created.
+        CacheDirectoryError: (a ``ValueError``) ``path`` exists and is not a directory, or
+            cannot be created or written to; nothing is switched on.
     """
-    directory = default_cache_dir() if path is None else pathlib.Path(path).expanduser()
-    if directory.exists() and not directory.is_dir():
-        raise ValueError(
-            f"path must be a directory for the compilation cache; got a file: {directory}"
-        )
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ValueError(
-            f"path: cannot create the compilation cache directory {directory}: {err}"
-        ) from err
+    if path is not None:
+        directory, source = pathlib.Path(path).expanduser(), "path"
+    else:
+        directory = default_cache_dir()
+        source = ENV_DIR if os.environ.get(ENV_DIR) else f"the default cache ({ENV_DIR} unset)"
+    _check_directory(directory, source)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     # Every program: the small ones add up over a run of many problem shapes.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -54,6 +54,7 @@ import optax
 
 import trajrep
 from trajrep._app import ApplicationSetup, setup_application
+from trajrep._cache import CacheDirectoryError
 from trajrep._exported import ProgramStore
 from trajrep._problem import DEFAULT_NUM_STEPS
 from trajrep._solve import check_entry
@@ -1508,7 +1509,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 sub.error(str(exc))
     # Float64 (the paper's errors fall by 10 decades), XLA:CPU's loop threshold unless
     # the user set XLA_FLAGS, the compilation cache unless opted out: trajrep._app.
-    setup = setup_application(cache=not args.no_cache)
+    try:
+        setup = setup_application(cache=not args.no_cache)
+    except CacheDirectoryError as exc:
+        sub.error(str(exc))
     args.programs = setup.programs
     _startup(args, setup)
     try:
