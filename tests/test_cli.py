@@ -4,6 +4,7 @@ the exit statuses, the help text."""
 import json
 import math
 import os
+import pathlib
 import re
 import subprocess
 import sys
@@ -362,3 +363,21 @@ def test_verbose_says_where_the_time_goes(tmp_path):
     assert {k: v for k, v in rec2.items() if k not in timing} == {
         k: v for k, v in rec.items() if k not in timing
     }
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file", "/proc"])
+def test_an_unusable_cache_directory_is_a_usage_error(where, tmp_path, capsys, monkeypatch):
+    # Before anything is solved: one line naming the variable and the path, exit status 2
+    # (a fresh process for one; in this one the setup fails before it changes anything).
+    file = tmp_path / "a_file"
+    file.write_text("")
+    path = {"a file": file, "under a file": file / "cache", "/proc": pathlib.Path("/proc")}[where]
+    if where == "/proc" and not path.is_dir():
+        pytest.skip("no /proc (a directory that even root cannot write to)")
+    args = ["solve", "3", "--samples", "20", "--quiet"]
+    if where == "a file":
+        proc = trajrep_cli(*args, env={"TRAJREP_CACHE_DIR": str(path)})
+    else:
+        monkeypatch.setenv("TRAJREP_CACHE_DIR", str(path))
+        proc = trajrep_main(capsys, *args)
+    one_line_error(proc, "TRAJREP_CACHE_DIR", str(path))
