@@ -27,7 +27,9 @@ temporary name and renamed into place, so a reader never sees a partial one.
 
 A call whose key cannot be made stable (an argument printed with its address, a global
 without a stable description) is an ordinary traced one, and so is any failure to export
-or write an artifact: the store only ever saves time, and never changes an answer.
+or write an artifact: the store only ever saves time. What code reaches by routes the key
+does not follow (``globals()``, a function's attributes, a file read while tracing) is
+beyond it.
 
 It is the applications' (the ``trajrep`` command keeps its store beside the compilation
 cache and switches both off together); the library never uses it by itself.
@@ -522,7 +524,7 @@ class ProgramStore:
             try:
                 out = program(leaves)
             except Exception as err:  # noqa: BLE001 (fn is not run here: the file is at fault)
-                self._drop(self.path(key), f"it failed to run: {err}")
+                self._drop(self.path(key), f"it failed to run: {err}", stacklevel=3)
             else:
                 return self._done("loaded", key, program, out)
         program = self._export(key, fn, treedef, static, leaves)
@@ -554,7 +556,9 @@ class ProgramStore:
 
         return program
 
-    def _drop(self, path: pathlib.Path, why: str) -> None:
+    def _drop(self, path: pathlib.Path, why: str, stacklevel: int = 4) -> None:
+        """Delete a stored file that failed a check, and say so (the caller of ``call`` is
+        ``stacklevel`` frames up)."""
         self.counts["dropped"] += 1
         try:
             path.unlink(missing_ok=True)
@@ -564,7 +568,7 @@ class ProgramStore:
         warnings.warn(
             f"trajrep: deleted the stored program {path}, {why[:300]}; exporting it anew",
             RuntimeWarning,
-            stacklevel=4,
+            stacklevel=stacklevel,
         )
 
     def _load(self, key: str) -> Callable | None:
@@ -577,6 +581,9 @@ class ProgramStore:
             structure, exported = self._parse(data, key)
         except _Damaged as err:
             self._drop(path, str(err))
+            return None
+        except Exception as err:  # noqa: BLE001 (e.g. JSON nested too deep: unreadable)
+            self._drop(path, f"it cannot be read: {type(err).__name__}: {err}")
             return None
         return self._program(exported, structure)
 
@@ -602,7 +609,7 @@ class ProgramStore:
             raise _Damaged("its sha256 does not match its contents")
         try:
             structure = _decode(json.loads(payload[: sizes[0]]))
-        except ValueError as err:
+        except (ValueError, KeyError) as err:
             raise _Damaged(f"its output structure is unusable: {err}") from None
         try:
             exported = jax.export.deserialize(bytearray(payload[sizes[0] :]))
