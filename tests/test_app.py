@@ -445,19 +445,46 @@ def test_racing_writers_never_leave_a_partial_file(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file left
 
 
-def test_the_key_is_the_same_in_another_process(tmp_path, small_problem):
-    # A key that changed from process to process would never be found again.
+USER_MODULE = """
+import jax.numpy as jnp
+from trajrep.systems import Unicycle
+
+GAINS = {"drift": 0.1, "unused": [1, 2]}
+
+
+def helper(q):
+    return GAINS["drift"] * jnp.ones_like(q)
+
+
+class Mine(Unicycle):
+    names = frozenset({"a", "b", "c", "d"})
+
+    def drift(self, q):
+        return helper(q) if "a" in {"a", "b", "e"} else q
+"""
+
+
+def test_the_key_is_the_same_in_another_process(tmp_path, small_problem, monkeypatch):
+    # A key that changed from process to process would never be found again: the paper's
+    # problem, and one with a user's system from a module file (sets among its constants,
+    # whose order follows the string hash seed).
+    (tmp_path / "store_user_module.py").write_text(USER_MODULE)
     script = textwrap.dedent(
         """
+        import equinox as eqx
         import jax
         jax.config.update("jax_enable_x64", True)
         import trajrep
         from trajrep._exported import ProgramStore
+        from store_user_module import Mine
         sim = trajrep.paper.simulation(3, num_steps=20)
-        print(ProgramStore(".").key(trajrep.solve, (sim.problem, trajrep.GaussNewton()), {}))
+        mine = eqx.tree_at(lambda p: p.system, sim.problem, Mine())
+        for problem in (sim.problem, mine):
+            print(ProgramStore(".").key(trajrep.solve, (problem, trajrep.GaussNewton()), {}))
         """
     )
-    env = {**os.environ, "PYTHONPATH": str(pathlib.Path(trajrep.__file__).parents[1])}
+    path = os.pathsep.join([str(pathlib.Path(trajrep.__file__).parents[1]), str(tmp_path)])
+    env = {**os.environ, "PYTHONPATH": path, "PYTHONHASHSEED": "12345"}
     proc = subprocess.run(
         [sys.executable, "-c", script],
         capture_output=True,
@@ -468,8 +495,15 @@ def test_the_key_is_the_same_in_another_process(tmp_path, small_problem):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     problem, solver = small_problem
-    here = ProgramStore(tmp_path).key(trajrep.solve, (problem, solver), {})
-    assert here is not None and proc.stdout.split()[-1] == here
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from store_user_module import Mine
+
+    store = ProgramStore(tmp_path)
+    here = [
+        store.key(trajrep.solve, (p, solver), {}) for p in (problem, with_system(problem, Mine()))
+    ]
+    assert None not in here and len(set(here)) == 2
+    assert proc.stdout.split()[-2:] == here
 
 
 def test_an_unusable_cache_directory_is_named(tmp_path, monkeypatch):

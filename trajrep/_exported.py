@@ -488,8 +488,8 @@ class ProgramStore:
         describe = _Describer()
         try:
             code = [describe(fn), *(describe(t) for t in _types((args, kwargs)))]
-        except _Unstable as why:
-            _log.debug("no stable key for %s: %s", getattr(fn, "__qualname__", fn), why)
+        except Exception as why:  # noqa: BLE001 (_Unstable, or a value that fails to describe)
+            _log.debug("no stable key for %s: %r", getattr(fn, "__qualname__", fn), why)
             return None
         text = "\n".join(
             [
