@@ -200,6 +200,9 @@ def drift_helper(q):
     return DRIFT_GAIN * jnp.ones_like(q)
 
 
+DRIFT_JACOBIAN = jax.jacfwd(jnp.cos)
+
+
 def with_system(problem, system):
     return eqx.tree_at(lambda p: p.system, problem, system)
 
@@ -258,8 +261,16 @@ def test_the_key_follows_the_code_of_the_users_classes(tmp_path, small_problem, 
     assert key(Mine()) is None
     monkeypatch.setattr(sys.modules[__name__], "drift_helper", lambda q: q)
     helper_changed = key(Mine())
+
+    class Mine(Unicycle):  # a global function JAX made of another
+        def drift(self, q):
+            return DRIFT_JACOBIAN(q) @ q
+
+    transformed = key(Mine())
+    monkeypatch.setattr(sys.modules[__name__], "DRIFT_JACOBIAN", jax.jacfwd(jnp.sin))
+    transformed_changed = key(Mine())
     keys = [base, other_code, constant, closure, closure_changed, helper, global_changed]
-    keys.append(helper_changed)
+    keys += [helper_changed, transformed, transformed_changed]
     assert len(set(keys)) == len(keys)
 
 

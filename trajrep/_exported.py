@@ -256,14 +256,14 @@ class _Describer:
     def _function(self, fn: types.FunctionType) -> str:
         module = fn.__module__ or fn.__globals__.get("__name__")
         name = f"{module}.{fn.__qualname__}"
-        if _covered(module):
-            return f"function {name}"
         cells = []
         for cell in fn.__closure__ or ():
             try:
                 cells.append(self(cell.cell_contents))
             except ValueError:  # an empty cell
                 cells.append("<empty cell>")
+        if _covered(module):  # its code is covered; what a factory closed over is not
+            return f"function {name} {_sha(*cells)}" if cells else f"function {name}"
         named = sorted(n for n in _names(fn.__code__) if n in fn.__globals__)
         parts = [
             name,
