@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 import re
 import zipfile
 
@@ -349,3 +350,128 @@ def test_round_trip_of_an_iterative_solution(tmp_path):
     assert loaded.progress_label == "iteration"
     assert loaded.reason_name == sol.reason_name
     assert_bitwise_equal(sol, loaded)
+
+
+# A saved file whose arrays are consistent with its metadata but do not make a Solution.
+
+
+def test_load_rejects_an_unknown_status_code(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _rewrite(path, lambda a: a.update(status=np.array(42, np.int32)))
+    with pytest.raises(
+        ValueError,
+        match=_damaged(path, re.escape("unknown status code(s) 42 in array 'status' (known: 0 ")),
+    ):
+        load_solution(path)
+
+
+def test_load_rejects_an_unknown_reason_and_a_status_not_its_reasons(tmp_path, solution):
+    path = _saved(tmp_path, solution)
+    _rewrite(path, lambda a: a.update(reason=np.array(-1, np.int32)))
+    with pytest.raises(ValueError, match=_damaged(path, re.escape("unknown reason code(s) -1"))):
+        load_solution(path)
+    path = _saved(tmp_path, solution, "other.npz")
+    # STALLED (5) with the stop rule TARGET, which ends a solve converged.
+    _rewrite(path, lambda a: a.update(status=np.array(5, np.int32), reason=np.array(0, np.int32)))
+    with pytest.raises(
+        ValueError,
+        match=_damaged(
+            path,
+            re.escape("array 'status' = 5 (stalled) where array 'reason' = 0 (target) implies"),
+        ),
+    ):
+        load_solution(path)
+
+
+def test_load_rejects_shapes_and_dtypes_that_make_no_solution(tmp_path, solution):
+    # The metadata records the edited shapes and dtypes: the arrays themselves are checked.
+    def edit(path, **new):
+        def apply(a):
+            a.update(new)
+            meta = json.loads(str(a["__metadata__"]))
+            meta["shapes"] = {k: list(v.shape) for k, v in a.items() if k != "__metadata__"}
+            meta["dtypes"] = {k: str(v.dtype) for k, v in a.items() if k != "__metadata__"}
+            a["__metadata__"] = np.array(json.dumps(meta))
+
+        _rewrite(path, apply)
+
+    n, d = np.shape(solution.states)
+    path = _saved(tmp_path, solution)
+    edit(path, states=np.zeros((n - 1, d)))
+    with pytest.raises(
+        ValueError,
+        match=_damaged(
+            path, re.escape(f"array 'states' of shape ({n - 1}, {d}), whose K = {n - 1} disagrees")
+        ),
+    ):
+        load_solution(path)
+    path = _saved(tmp_path, solution, "batch.npz")
+    edit(path, num_steps=np.zeros(2, np.int32))
+    with pytest.raises(ValueError, match=_damaged(path, re.escape("array 'num_steps' of shape"))):
+        load_solution(path)
+    path = _saved(tmp_path, solution, "ints.npz")
+    edit(path, progress=np.zeros(np.shape(solution.progress), np.int64))
+    with pytest.raises(
+        ValueError,
+        match=_damaged(
+            path, re.escape("array 'progress' of dtype int64 (expected a floating-point dtype)")
+        ),
+    ):
+        load_solution(path)
+
+
+# Writing is atomic: the previous file survives a failure, and no temporary file is left.
+
+
+def _failing_savez(exc):
+    """``np.savez`` that writes the archive's first bytes, then fails with ``exc``."""
+
+    def savez(f, **arrays):
+        f.write(b"PK\x03\x04 the first bytes of an archive")
+        f.flush()
+        raise exc
+
+    return savez
+
+
+@pytest.mark.parametrize("exc", [OSError(28, "No space left on device"), KeyboardInterrupt()])
+def test_a_failed_save_keeps_the_previous_file(tmp_path, solution, monkeypatch, exc):
+    path = _saved(tmp_path, solution)
+    before = path.read_bytes()
+    monkeypatch.setattr(np, "savez", _failing_savez(exc))
+    with pytest.raises(type(exc)):
+        save_solution(path, solution)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file
+    monkeypatch.undo()
+    assert_bitwise_equal(solution, load_solution(path))
+    # A first save that fails leaves no file at all.
+    monkeypatch.setattr(np, "savez", _failing_savez(exc))
+    with pytest.raises(type(exc)):
+        save_solution(tmp_path / "new.npz", solution)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_atomic_write_replaces_keeps_the_mode_and_follows_links(tmp_path):
+    from trajrep._io import atomic_write
+
+    path = tmp_path / "a.json"
+    with atomic_write(path, "w") as f:
+        assert f.name != str(path) and f.name.endswith(".json")  # a temporary file beside it
+        f.write("one")
+        assert path.exists() is False  # nothing is seen before the block ends
+    assert path.read_text() == "one"
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # a new file's usual mode
+    path.chmod(0o600)
+    link = tmp_path / "link.json"
+    link.symlink_to(path)
+    with atomic_write(link, "w") as f:
+        f.write("two")
+    assert link.is_symlink() and path.read_text() == "two"
+    assert path.stat().st_mode & 0o777 == 0o600
+    with pytest.raises(ValueError, match="mode must be 'wb' or 'w'; got 'a'"):
+        with atomic_write(path, "a"):
+            pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "link.json"]

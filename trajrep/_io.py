@@ -22,21 +22,97 @@ import errno
 import json
 import math
 import os
+import secrets
+import stat
 import zipfile
 import zlib
+from collections.abc import Iterator
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._solution import Solution, Status
+from ._solution import Solution, Status, StopReason
 
 FORMAT_VERSION = 2
 """2: the Solution with progress, reason and progress_label (1: theta, theta_final)."""
 _META_KEY = "__metadata__"
 # Array-valued fields up to this size are written into the metadata as lists.
 _MAX_LISTED = 64
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[Any]:
+    """A new file object for ``path`` that replaces ``path`` only once it is complete.
+
+    The data go to a temporary file beside ``path`` (the same directory, so the
+    rename cannot cross file systems; its name ends with ``path``'s suffix, so
+    writers that pick a format by name, e.g. ``f.name``, still do). When the
+    block ends without an error the file is flushed, ``fsync``-ed and renamed
+    over ``path`` (``os.replace``, atomic on POSIX), so ``path`` holds either
+    its previous content or the new one, never a part: a full disk, an error
+    of the writer or an interrupt leaves the previous file intact, and the
+    temporary file is removed. The new file gets the mode of the file it
+    replaces, else the usual ``0o666`` less the umask. A symbolic link is
+    followed: its target is replaced. A device or a pipe (``/dev/null``) is
+    written directly.
+
+    Args:
+        path: the file to write.
+        mode: ``"wb"`` (default) or ``"w"`` (text, UTF-8).
+    """
+    if mode not in ("wb", "w"):
+        raise ValueError(f"mode must be 'wb' or 'w'; got {mode!r}")
+    target = os.path.realpath(os.fspath(path))
+    text = {} if "b" in mode else {"encoding": "utf-8"}
+    try:
+        kind = stat.S_IFMT(os.stat(target).st_mode)
+    except OSError:
+        kind = None  # no file yet (or none to look at): a new one is written
+    if kind not in (None, stat.S_IFREG, stat.S_IFDIR):
+        # A device or a pipe (e.g. /dev/null): written as it is, never replaced.
+        with open(target, mode, **text) as f:
+            yield f
+        return
+    directory, name = os.path.split(target)
+    suffix = os.path.splitext(name)[1]
+    exclusive = mode.replace("w", "x")  # O_CREAT | O_EXCL, 0o666 less the umask
+    while True:
+        # The name cut short: the temporary one must fit the file system's name limit too.
+        tmp = os.path.join(directory, f".{name[:200]}.{secrets.token_hex(4)}.tmp{suffix[:16]}")
+        try:
+            f = open(tmp, exclusive, **text)
+            break
+        except FileExistsError:
+            continue
+    try:
+        with f:
+            with contextlib.suppress(OSError):
+                os.chmod(f.fileno(), stat.S_IMODE(os.stat(target).st_mode))
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_directory(directory)
+
+
+def _fsync_directory(directory: str) -> None:
+    """Make a rename in ``directory`` durable (where the platform allows it)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _describe_value(v) -> Any:
@@ -161,8 +237,10 @@ def save_solution(
         text = json.dumps(meta, allow_nan=False)
     except (TypeError, ValueError) as err:
         raise TypeError(f"metadata must be JSON-serialisable; got {metadata!r}: {err}") from err
-    # A file object, so that numpy does not append ".npz" to a name without it.
-    with open(path, "wb") as f:
+    # A file object, so that numpy does not append ".npz" to a name without it; written
+    # beside the target and renamed over it once complete (the previous file survives a
+    # failure).
+    with atomic_write(path, "wb") as f:
         np.savez(f, **arrays, **{_META_KEY: np.array(text)})
 
 
@@ -266,6 +344,76 @@ def _read_metadata(path: str, data) -> dict[str, Any]:
     return meta
 
 
+_CODES = ("status", "reason", "num_steps", "num_rejected", "num_evaluations")
+_LABELS = ("theta", "iteration")
+# The trailing axes of each array past the batch axes: names shared between arrays
+# must agree (H the history, s the error components, K the grid's nodes).
+_TRAILING = {
+    "progress": ("H",),
+    "error_history": ("H", "s"),
+    "error_initial": ("s",),
+    "error_final": ("s",),
+    "tracking_error_final": ("s",),
+    "progress_final": (),
+    "ts": ("K",),
+    "controls": ("K", "m"),
+    "states": ("K", "n"),
+    "outputs": ("K", "o"),
+    "desired": ("K", "o"),
+    **dict.fromkeys(_CODES, ()),
+}
+
+
+def _check_arrays(path: str, arrays: dict[str, np.ndarray]) -> None:
+    """The arrays make a :class:`Solution`: integer codes that are known statuses and stop
+    rules (the status the rule's own), floating-point data, and shapes that agree."""
+    for n, a in arrays.items():
+        integer = n in _CODES
+        kind = "an integer" if integer else "a floating-point"
+        if not np.issubdtype(a.dtype, np.integer if integer else np.floating):
+            raise _damaged(path, f"array {n!r} of dtype {a.dtype} (expected {kind} dtype)")
+    batch = arrays["status"].shape
+    sizes: dict[str, tuple[int, str]] = {}
+    for n, names in _TRAILING.items():
+        shape = arrays[n].shape
+        expected = "(" + ", ".join([*(str(b) for b in batch), *names]) + ")"
+        if len(shape) != len(batch) + len(names) or shape[: len(batch)] != batch:
+            raise _damaged(
+                path,
+                f"array {n!r} of shape {shape} (expected {expected}: the batch shape of "
+                f"'status', {batch}, then {len(names)} more ax{'i' if len(names) == 1 else 'e'}s)",
+            )
+        for name, size in zip(names, shape[len(batch) :], strict=True):
+            first = sizes.setdefault(name, (size, n))
+            if first[0] != size:
+                raise _damaged(
+                    path,
+                    f"array {n!r} of shape {shape}, whose {name} = {size} disagrees with "
+                    f"array {first[1]!r} ({name} = {first[0]})",
+                )
+    for n, enum in (("status", Status), ("reason", StopReason)):
+        values = np.unique(arrays[n])
+        unknown = [int(v) for v in values if int(v) not in enum._value2member_map_]
+        if unknown:
+            known = ", ".join(f"{m.value} {m.name.lower()}" for m in enum)
+            raise _damaged(
+                path,
+                f"unknown {n} code(s) {', '.join(map(str, unknown[:8]))} in array {n!r} "
+                f"(known: {known})",
+            )
+    implied = np.vectorize(lambda r: int(StopReason(int(r)).status), otypes=[np.int64])
+    if arrays["reason"].size and np.any(implied(arrays["reason"]) != arrays["status"]):
+        status, reason = arrays["status"].ravel(), arrays["reason"].ravel()
+        i = int(np.flatnonzero(implied(reason) != status)[0])
+        raise _damaged(
+            path,
+            f"array 'status' = {int(status[i])} ({Status(int(status[i])).name.lower()}) "
+            f"where array 'reason' = {int(reason[i])} "
+            f"({StopReason(int(reason[i])).name.lower()}) implies "
+            f"{StopReason(int(reason[i])).status.name.lower()}",
+        )
+
+
 def load_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """The JSON metadata of a file written by :func:`save_solution`.
 
@@ -289,8 +437,11 @@ def load_solution(path: str | os.PathLike) -> Solution:
         FileNotFoundError: there is no file at ``path``.
         ValueError: the file is not a complete trajrep solution file of this format
             version: not an npz archive, truncated, without (JSON) metadata, of
-            another format version, missing arrays, or arrays whose dtype or shape
-            differs from what the metadata records.
+            another format version, missing arrays, arrays whose dtype or shape
+            differs from what the metadata records or that do not make a Solution
+            (unknown status or stop-rule codes, a status other than its stop rule's,
+            shapes that disagree, a float array of integers); the message names the
+            file and the array.
     """
     path = os.fspath(path)
     names = _array_fields()
@@ -314,13 +465,17 @@ def load_solution(path: str | os.PathLike) -> Solution:
                 path,
                 f"array {n!r} of shape {a.shape} (the metadata records {_shape(shapes[n])})",
             )
-        if n == "status" and not np.issubdtype(a.dtype, np.integer):
-            raise _damaged(path, f"array 'status' of dtype {a.dtype} (expected an integer dtype)")
+    _check_arrays(path, arrays)
     static = meta.get("static") or {}
     if not isinstance(static, dict):
         raise _damaged(path, "metadata whose 'static' entry is not a JSON object")
     # Static fields the file does not record keep their defaults.
     fields = {n: static[n] for n in _static_fields() if n in static}
+    label = fields.get("progress_label", "theta")
+    if label not in _LABELS:
+        raise _damaged(
+            path, f"a 'progress_label' of {label!r} (expected one of {', '.join(_LABELS)})"
+        )
     for n, a in arrays.items():
         j = jnp.asarray(a)
         fields[n] = j if j.dtype == a.dtype else a

@@ -43,6 +43,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 
 from ._constraints import AbstractObstacle, Box, Circle
+from ._io import atomic_write
 from ._problem import Problem
 from ._solution import Solution, Status
 from .paper import TITLES, Simulation
@@ -795,14 +796,18 @@ def save_plan_gif(
     dpi: float = 80,
 ):
     """Write :func:`animate_plan` as an animated GIF (matplotlib's Pillow writer) and
-    close its figure; returns ``path``. 40 frames at 80 dpi are a few hundred KB."""
+    close its figure; returns ``path``. 40 frames at 80 dpi are a few hundred KB. The GIF
+    replaces ``path`` only once complete (:func:`trajrep._io.atomic_write`): a failure
+    leaves a previous file intact."""
     from matplotlib.animation import PillowWriter
 
     anim = animate_plan(
         problem, sol, name=name, radius=radius, inflation=inflation, frames=frames, fps=fps
     )
     try:
-        anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+        with atomic_write(path, "wb") as f:
+            # Pillow writes the temporary file by its name (its ".gif" suffix picks GIF).
+            anim.save(f.name, writer=PillowWriter(fps=fps), dpi=dpi)
     finally:
         plt.close(anim._fig)
     return path
