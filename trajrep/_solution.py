@@ -160,14 +160,15 @@ def status_of(reason: Array) -> Array:
 
 
 class Solution(eqx.Module):
-    """Result of a solve. Histories have a fixed length (``max_steps + 1``) and are
-    padded with ``inf`` past ``num_steps``, so that solutions can be batched.
+    """Result of a solve. Histories have a fixed length (``max_steps + 1``; an iterative
+    method's at most 4096 entries: the start, the first 4094 accepted steps and the
+    last) and are padded with ``inf`` past ``num_steps``, so that solutions can be batched.
 
     Attributes:
         progress: where the history was saved: θ for the θ-flow, the
             iteration number for iterative methods (``progress_label`` says
             which); ``0`` first.
-        error_history: the objective at those points, ``(max_steps + 1, s)``
+        error_history: the objective at those points, ``(H, s)``
             (``e_T`` for the θ-flow; the scalar objective for iterative methods).
         control: final control parameters ``p`` (the representation's vector).
         controls: the final control at the grid nodes, ``(N + 1, m)``.

@@ -3,9 +3,10 @@
 A method implements ``init`` / ``step`` / ``terminate`` / ``postprocess`` over
 its own named state (:class:`AbstractIterativeSolver`); :func:`iterate` owns
 everything else: the ``lax.while_loop``, the step budget, the inf-padded
-histories (fixed length ``max_steps + 1``, so that solutions batch under
-``jax.vmap``), the counters, the stop reason and its status, and the
-:class:`~trajrep.Solution`, assembled from one rollout of the final control.
+histories (a fixed length, so that solutions batch under ``jax.vmap``: ``max_steps
++ 1`` entries, at most :data:`HISTORY_LENGTH`), the counters, the stop reason and
+its status, and the :class:`~trajrep.Solution`, assembled from one rollout of the
+final control.
 """
 
 from __future__ import annotations
@@ -23,6 +24,17 @@ from .._solution import RUNNING, Solution, StopReason, build_solution
 from ._base import AbstractSolver
 
 _State = TypeVar("_State")
+
+HISTORY_LENGTH = 4096
+"""The most entries an iterative solve's history keeps: its memory is bounded whatever
+``max_steps`` allows. A solve with more accepted steps keeps the start and the first
+``HISTORY_LENGTH - 2`` accepted steps, then, in the last entry, the latest accepted step
+(at the end of the solve: the last one)."""
+
+
+def history_length(max_steps: int) -> int:
+    """The length of the histories of an iterative solve with the budget ``max_steps``."""
+    return min(max_steps + 1, HISTORY_LENGTH)
 
 
 class Report(eqx.Module):
@@ -51,7 +63,8 @@ class AbstractIterativeSolver(AbstractSolver, Generic[_State]):
     non-finite objective at ``p0`` ends the solve before the first step.
 
     Subclasses have the fields ``max_steps`` (an int, static: it sizes the
-    history) and ``integrator`` (the rollout that defines the objective).
+    history, up to :data:`HISTORY_LENGTH`) and ``integrator`` (the rollout that
+    defines the objective).
     Everything must be traceable: the driver runs inside ``jax.jit``.
     """
 
@@ -92,7 +105,7 @@ def iterate(solver: AbstractIterativeSolver, problem: Problem, p0: Array) -> Sol
     dtype = p0.dtype
     state, report = solver.init(problem, p0)
     value0 = jnp.asarray(report.value, dtype)
-    size = solver.max_steps + 1
+    size = history_length(solver.max_steps)
     history_x = jnp.full((size,), jnp.inf, dtype).at[0].set(0.0)
     history_value = jnp.full((size, 1), jnp.inf, dtype).at[0, 0].set(value0)
     int32 = jnp.int32
@@ -111,9 +124,11 @@ def iterate(solver: AbstractIterativeSolver, problem: Problem, p0: Array) -> Sol
         k = c.iterations + 1
         good = jnp.asarray(report.accepted)
         accepted = c.accepted + good.astype(int32)
-        history_x = jnp.where(good, c.history_x.at[accepted].set(k.astype(dtype)), c.history_x)
+        # Past the end of the history the last entry is overwritten: it keeps the latest.
+        at = jnp.minimum(accepted, size - 1)
+        history_x = jnp.where(good, c.history_x.at[at].set(k.astype(dtype)), c.history_x)
         history_value = jnp.where(
-            good, c.history_value.at[accepted, 0].set(report.value), c.history_value
+            good, c.history_value.at[at, 0].set(report.value), c.history_value
         )
         done, why = solver.terminate(problem, p, state)
         reason = jnp.where(done, why, jnp.where(k >= solver.max_steps, StopReason.BUDGET, RUNNING))

@@ -94,7 +94,8 @@ class GaussNewton(AbstractIterativeSolver[_GaussNewtonState]):
         xtol: converged when an accepted step is shorter than
             ``xtol (||p||_M + xtol)`` in the L2 norm.
         target_atol: converged when the objective falls below it.
-        max_steps: iteration budget (accepted plus rejected; the history length - 1).
+        max_steps: iteration budget (accepted plus rejected; the history keeps up to
+            max_steps + 1 entries, at most 4096).
         cg_rtol, cg_rtol_min: the inner CG solve stops at the relative
             residual ``clip((||g|| / ||g_0||)^2, cg_rtol_min, cg_rtol)`` (an
             Eisenstat-Walker forcing term: cheap steps while far from the

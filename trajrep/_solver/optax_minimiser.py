@@ -70,7 +70,8 @@ class OptaxMinimiser(AbstractIterativeSolver[_OptaxState]):
 
     Attributes:
         optimizer: the optax ``GradientTransformation``; default ``optax.lbfgs()``.
-        max_steps: the iteration budget (also the history length - 1).
+        max_steps: the iteration budget (the history keeps up to max_steps + 1 entries,
+            at most 4096).
         gtol: converged when the L2 norm of the gradient (the Euclidean norm
             in ``z``, i.e. ``||alpha||``) falls below ``gtol`` times its
             initial value.
