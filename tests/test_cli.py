@@ -301,7 +301,7 @@ def test_exit_status_scheme():
     assert cli.exit_status([rec("converged", False)]) == 4
     assert cli.exit_status([rec("converged", None)]) == 4
     assert cli.exit_status([rec("max_steps", False)]) == 3  # 3 wins over 4
-    assert set(cli.EXIT_CODES) == {0, 1, 2, 3, 4}
+    assert set(cli.EXIT_CODES) == {0, 1, 2, 3, 4, 5, 130}
 
 
 def test_a_result_that_fails_its_certificate_is_flagged_and_exits_4(capsys):
@@ -362,3 +362,113 @@ def test_verbose_says_where_the_time_goes(tmp_path):
     assert {k: v for k, v in rec2.items() if k not in timing} == {
         k: v for k, v in rec.items() if k not in timing
     }
+
+
+# ------------------------------------------ output paths, interrupts, memory: one line each
+
+
+def no_solve(monkeypatch):
+    """Make any solve fail the test: the errors below are found before it."""
+    monkeypatch.setattr(cli, "run", lambda *a, **k: pytest.fail("the command solved"))
+
+
+def one_line(proc, code, prefix, *words):
+    assert proc.returncode == code, (proc.returncode, proc.stderr)
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith(prefix), proc.stderr
+    for word in words:
+        assert word in proc.stderr, (word, proc.stderr)
+
+
+@pytest.fixture
+def a_file(tmp_path):
+    path = tmp_path / "somefile"
+    path.write_text("not a directory")
+    return path
+
+
+def test_unwritable_json_and_out_are_refused_before_the_solve(a_file, capsys, monkeypatch):
+    no_solve(monkeypatch)
+    target = a_file / "sub" / "rec.json"  # under a regular file: unwritable, even for root
+    proc = trajrep_main(capsys, "solve", "1", "--samples", "20", "--quiet", "--json", str(target))
+    one_line_error(proc, "argument --json", f"cannot write {str(target)!r}", "Not a directory")
+    proc = trajrep_main(capsys, "reproduce", "1", "--samples", "20", "--out", str(a_file))
+    one_line(proc, 2, "trajrep reproduce: error: ", f"argument --out: {str(a_file)!r} is a file")
+    sub = a_file / "sub"
+    proc = trajrep_main(capsys, "reproduce", "1", "--samples", "20", "--out", str(sub))
+    one_line(proc, 2, "trajrep reproduce: error: ", f"--out: cannot write into {str(sub)!r}")
+    assert a_file.read_text() == "not a directory"
+
+
+@pytest.mark.skipif(os.access("/sys", os.W_OK) and not os.path.isdir("/sys/class"), reason="")
+def test_a_read_only_out_directory_is_refused_before_the_solve(capsys, monkeypatch):
+    # /sys exists and takes no new files, root's included (a probe file is tried there).
+    try:
+        open("/sys/trajrep-probe", "w").close()
+        pytest.skip("/sys takes files here")
+    except OSError:
+        pass
+    no_solve(monkeypatch)
+    proc = trajrep_main(capsys, "reproduce", "1", "--samples", "20", "--out", "/sys")
+    one_line(proc, 2, "trajrep reproduce: error: ", "argument --out: cannot write into '/sys'")
+
+
+def test_an_interrupt_exits_130_with_one_line(tmp_path, capsys, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "run", interrupted)
+    summary = tmp_path / "summary.json"
+    summary.write_text("previous")
+    proc = trajrep_main(capsys, "reproduce", "1", "--samples", "20", "--out", str(tmp_path))
+    assert proc.returncode == cli.EXIT_INTERRUPTED == 130
+    assert proc.stderr.splitlines()[-1:] == ["trajrep: interrupted"] and "Traceback" not in (
+        proc.stderr
+    )
+    assert summary.read_text() == "previous"  # nothing half-written
+    proc = trajrep_main(capsys, "solve", "1", "--samples", "20", "--quiet")
+    assert (proc.returncode, proc.stderr) == (130, "trajrep: interrupted\n")
+
+
+def test_out_of_memory_exits_5_with_one_line(capsys, monkeypatch):
+    message = "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 1.2e10 bytes."
+
+    def exhausted(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError(message + "\nBufferAssignment OOM Debugging ...")
+
+    monkeypatch.setattr(cli, "run", exhausted)
+    proc = trajrep_main(capsys, "solve", "1", "--samples", "20", "--quiet")
+    assert proc.returncode == cli.EXIT_MEMORY == 5
+    assert proc.stderr == (
+        f"trajrep: out of memory: {message} (try a smaller --multistart or --samples)\n"
+    )
+    # Any other runtime error is an internal error: its traceback is kept.
+    monkeypatch.setattr(cli, "run", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("bug")))
+    with pytest.raises(RuntimeError, match="bug"):
+        cli.main(["solve", "1", "--samples", "20", "--quiet"])
+
+
+def test_a_multistart_that_cannot_fit_is_refused_up_front(capsys, monkeypatch):
+    no_solve(monkeypatch)
+    monkeypatch.setattr(cli, "device_memory", lambda: (128 * 2**30, "machine"))
+    proc = trajrep_main(capsys, "solve", "3", "--multistart", "1000000", "--quiet")
+    one_line_error(
+        proc,
+        "argument --multistart: 1000000 starts need at least",
+        "GiB",
+        "more than the machine's 128 GiB",
+        "at most",
+    )
+    # A batch that fits is let through (to the solve, here refused by no_solve's stand-in).
+    monkeypatch.setattr(cli, "run", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    proc = trajrep_main(capsys, "solve", "3", "--multistart", "100", "--quiet")
+    assert proc.returncode == 130
+
+
+@pytest.mark.parametrize("k, method", [(3, "flow"), (2, "flow"), (1, "gauss-newton")])
+def test_start_bytes_is_the_size_of_a_start_and_its_solution(k, method):
+    # The lower bound of the refusal above, against the Solution's own shapes (nothing runs).
+    sim, solver = cli.prepare(k, cli.METHODS[method], 20)
+    shapes = jax.eval_shape(lambda: trajrep.solve(sim.problem, solver))
+    solution = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(shapes))
+    assert cli.start_bytes(sim.problem, solver) == solution + 2 * sim.problem.u0.nbytes

@@ -179,9 +179,20 @@ def test_listing(capsys):
         (["plan", "--out", "x"], ["--out", "NAME"]),
         (["plan", NAME, "--gif", "."], ["--gif", "directory"]),
         (["plan", NAME, "--gif", "a.gif", "--frames", "1"], ["--frames", ">= 2"]),
+        # The output paths: checked before the solve, not after it (the run lost).
+        (["plan", NAME, "--gif", "out.txt"], ["--gif", "'out.txt' must end in .gif"]),
+        (["plan", NAME, "--out", "{file}"], ["--out", "is a file, expected a directory"]),
+        (["plan", NAME, "--out", "{file}/sub"], ["--out", "cannot write into", "/sub'"]),
+        (["plan", NAME, "--json", "{file}/rec.json"], ["--json", "cannot write", "rec.json'"]),
+        (["plan", NAME, "--gif", "{file}/a.gif"], ["--gif", "cannot write", "a.gif'"]),
+        (["plan", "--list", "--json", "{file}/l.json"], ["--json", "somefile' is a file"]),
     ],
 )
-def test_usage_errors_exit_2(argv, words, capsys):
+def test_usage_errors_exit_2(argv, words, capsys, tmp_path, monkeypatch):
+    file = tmp_path / "somefile"  # a regular file: nothing can be created under it, by root too
+    file.write_text("")
+    argv = [a.format(file=file) for a in argv]
+    monkeypatch.setattr(trajrep, "solve", lambda *a, **k: pytest.fail("the command solved"))
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 2
@@ -317,3 +328,41 @@ def test_animation_frames(solved, tmp_path):
     assert (tmp_path / "a.gif").read_bytes()[:6] == b"GIF89a"
     with pytest.raises(ValueError, match="frames"):
         plot.animate_plan(problem, sol, frames=1)
+
+
+def test_a_failed_gif_or_figure_keeps_the_previous_file(solved, tmp_path, monkeypatch):
+    from PIL import Image
+
+    problem, sol = solved
+    gif = tmp_path / "a.gif"
+    plot.save_plan_gif(problem, sol, gif, frames=2)
+    before = gif.read_bytes()
+    assert before[:6] == b"GIF89a"
+
+    def full_disk(self, fp, *args, **kwargs):  # Pillow writes part of the GIF, then fails
+        with open(fp, "wb") as f:
+            f.write(b"GIF89a, the first bytes")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Image.Image, "save", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        plot.save_plan_gif(problem, sol, gif, frames=2)
+    assert gif.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["a.gif"]  # no temporary file left
+    monkeypatch.undo()
+    # The CLI's figures: one line naming --out and the file; the previous PNG intact.
+    png = tmp_path / "fig.png"
+    png.write_bytes(b"previous")
+    fig = plot.plot_plan_path(problem, sol)
+
+    def failing_savefig(f, **kwargs):
+        f.write(b"\x89PNG part")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(fig, "savefig", failing_savefig)
+    with pytest.raises(
+        cli.UsageError, match=r"argument --out: cannot write '.*fig.png': \[Errno 28\]"
+    ):
+        cli._save_png(fig, png, "--out")
+    assert png.read_bytes() == b"previous"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "fig.png"]

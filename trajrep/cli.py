@@ -23,11 +23,15 @@ up its own process in :func:`main`
 
 Exit status (:data:`EXIT_CODES`): 0 every solve converged, saturated or stopped at the
 grid's resolution (unresolved) and passed its certificate; 1 an internal error (a
-traceback); 2 a usage error, one line on stderr (a bad argument, or trajrep's input
-checks rejected the problem); 3 a solve did not succeed (stalled, max_steps,
-theta_max, diverged); 4 a solve succeeded but its result failed the certificate
-(:func:`trajrep.certify`). 3 wins over 4. ``plan``: 0 converged, 3 any other end
-(infeasible, stalled, max_steps, diverged).
+traceback); 2 a usage error, one line on stderr (a bad argument, an output path that
+cannot be written, a multistart batch that cannot fit in memory, or trajrep's input
+checks rejected the problem), all found before anything is solved; 3 a solve did not
+succeed (stalled, max_steps, theta_max, diverged); 4 a solve succeeded but its result
+failed the certificate (:func:`trajrep.certify`); 5 out of memory; 130 interrupted
+(SIGINT), one line on stderr. 3 wins over 4. ``plan``: 0 converged, 3 any other end
+(infeasible, stalled, max_steps, diverged). Every file is written to a temporary file
+beside it and renamed over it once complete: a failure or an interrupt never leaves a
+file half-written, nor destroys the previous one.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ import math
 import os
 import re
 import sys
+import tempfile
 import textwrap
 import time
 from collections.abc import Callable, Sequence
@@ -55,8 +60,10 @@ import optax
 import trajrep
 from trajrep._app import ApplicationSetup, setup_application
 from trajrep._exported import ProgramStore
+from trajrep._io import atomic_write
 from trajrep._problem import DEFAULT_NUM_STEPS
 from trajrep._solve import check_entry
+from trajrep._solver._iterate import history_length
 
 
 def _process_age() -> float | None:
@@ -97,17 +104,25 @@ EXIT_INTERNAL = 1
 EXIT_USAGE = 2
 EXIT_UNSUCCESSFUL = 3
 EXIT_UNCERTIFIED = 4
+EXIT_MEMORY = 5
+EXIT_INTERRUPTED = 130
 EXIT_CODES = {
     EXIT_OK: "success: every solve converged, saturated or ended unresolved (at the grid's "
     "resolution), and its result passed the certificate (plan: the solve converged)",
     EXIT_INTERNAL: "an internal error (a bug: the traceback is printed; please report it)",
-    EXIT_USAGE: "usage error, one line on stderr: a bad argument, or trajrep's input checks "
-    "rejected the problem (e.g. a K1-only method on Simulation 2)",
+    EXIT_USAGE: "usage error, one line on stderr: a bad argument, an output path that cannot "
+    "be written (--out, --json, --gif: checked before anything is solved; or a write that "
+    "fails later, e.g. on a full disk), a --multistart batch that cannot fit in memory, or "
+    "trajrep's input checks rejected the problem (e.g. a K1-only method on Simulation 2)",
     EXIT_UNSUCCESSFUL: "a solve did not succeed: it ended stalled, max_steps, theta_max, "
     "diverged or (plan) infeasible (the table's status and stop columns, or plan's summary, say "
     "how; reproduce and plan still write their files)",
     EXIT_UNCERTIFIED: "every solve succeeded, but a result failed its certificate: its error "
     "does not survive an accurate re-integration (the table's certified column says FAIL)",
+    EXIT_MEMORY: "out of memory, one line on stderr: the solve needed more memory than the "
+    "device had (try a smaller --multistart or --samples)",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C, SIGINT), one line on stderr; files already "
+    "written are complete, none is left half-written",
 }
 """The exit statuses of ``trajrep``; 3 wins over 4 when both apply."""
 
@@ -1178,8 +1193,6 @@ def _resolve_solve_arguments(args, sub: argparse.ArgumentParser) -> None:
             f"argument --gamma: the decay rate applies to the θ-flow methods ({flows}); "
             f"--method {args.method.name} has none"
         )
-    if args.json is not None and args.json.is_dir():
-        sub.error(f"argument --json: {str(args.json)!r} is a directory, expected a file name")
 
 
 def _resolve_plan_arguments(args, sub: argparse.ArgumentParser) -> None:
@@ -1200,10 +1213,6 @@ def _resolve_plan_arguments(args, sub: argparse.ArgumentParser) -> None:
                 f"argument {extra[0]}: needs a problem NAME (trajrep plan NAME {extra[0]} ...)"
             )
         return
-    if args.json not in (None, "-") and Path(args.json).is_dir():
-        sub.error(f"argument --json: {args.json!r} is a directory, expected a file name")
-    if args.gif is not None and args.gif.is_dir():
-        sub.error(f"argument --gif: {str(args.gif)!r} is a directory, expected a file name")
 
 
 # --------------------------------------------------------------------------- commands
@@ -1272,26 +1281,96 @@ def _finish(args) -> None:
         _say(f"total {_seconds(_process_age())} since the process started")
 
 
-def _write(path: Path, text: str) -> None:
+def _write_error(option: str, path: Path, exc: OSError) -> UsageError:
+    return UsageError(f"argument {option}: cannot write {str(path)!r}: {_one_line(exc)}")
+
+
+def _write(path: Path, text: str, option: str) -> None:
+    """Write ``text`` to ``path`` (its directories created), replacing a previous file only
+    once complete (:func:`trajrep._io.atomic_write`)."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
+        with atomic_write(path, "w") as f:
+            f.write(text)
     except OSError as exc:
-        raise UsageError(f"cannot write {str(path)!r}: {_one_line(exc)}") from None
+        raise _write_error(option, path, exc) from None
+
+
+def _save_png(fig, path: Path, option: str) -> None:
+    """``fig`` as a PNG at ``path``, replacing a previous file only once complete."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=100)
+    except OSError as exc:
+        raise _write_error(option, path, exc) from None
+    finally:
+        plt.close(fig)
 
 
 def _render(plot, sim, sol, certified, out: Path, k: int) -> tuple[list[str], float]:
     """Simulation ``k``'s figures, written to ``out`` as PNG: their names and the seconds."""
-    import matplotlib.pyplot as plt
-
     t0 = time.perf_counter()
     names = []
     for name, fig in plot.figures_for(sim, sol, certified=certified).items():
         path = out / f"sim{k}_{name}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        _save_png(fig, path, "--out")
         names.append(path.name)
     return names, time.perf_counter() - t0
+
+
+def _directory_error(option: str, path: Path) -> str | None:
+    """Why ``path`` cannot take new files (it is created if missing), or ``None``."""
+    if path.exists() and not path.is_dir():
+        return f"argument {option}: {str(path)!r} is a file, expected a directory"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):  # a probe: may a file be created there?
+            pass
+    except OSError as exc:
+        return f"argument {option}: cannot write into {str(path)!r}: {_one_line(exc)}"
+    return None
+
+
+def _file_error(option: str, path: Path, suffix: str | None = None) -> str | None:
+    """Why ``path`` cannot be written (its directory is created if missing), or ``None``."""
+    if path.is_dir():
+        return f"argument {option}: {str(path)!r} is a directory, expected a file name"
+    if suffix is not None and path.suffix.lower() != suffix:
+        return (
+            f"argument {option}: {str(path)!r} must end in {suffix} (the file format is "
+            f"{suffix[1:].upper()})"
+        )
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        return f"argument {option}: cannot write {str(path)!r}: {str(parent)!r} is a file"
+    error = _directory_error(option, parent)
+    if error is not None:
+        return f"argument {option}: cannot write {str(path)!r}: " + error.split(": ", 1)[1]
+    return None
+
+
+def _check_outputs(args, sub: argparse.ArgumentParser) -> None:
+    """Every output path checked before anything is solved: a directory that can take
+    files (created if missing), a file name in a writable directory, a known extension.
+    Errors go through ``sub.error`` (one line, exit status 2)."""
+    checks = []
+    if args.command == "reproduce":
+        checks.append(_directory_error("--out", args.out))
+    elif args.command == "solve":
+        if args.json is not None:
+            checks.append(_file_error("--json", args.json))
+    else:
+        if args.json not in (None, "-"):
+            checks.append(_file_error("--json", Path(args.json)))
+        if args.out is not None:
+            checks.append(_directory_error("--out", args.out))
+        if args.gif is not None:
+            checks.append(_file_error("--gif", args.gif, ".gif"))
+    for error in checks:
+        if error is not None:
+            sub.error(error)
 
 
 def _reproduce(args) -> int:
@@ -1304,11 +1383,7 @@ def _reproduce(args) -> int:
     from . import plot
 
     method = METHODS["flow"]
-    out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"argument --out: cannot create {str(out)!r}: {_one_line(exc)}") from None
+    out: Path = args.out  # checked (and created) by _check_outputs
     records, written = [], []
     start = time.perf_counter()
     # The figures are drawn by one thread of their own, while the next simulation solves:
@@ -1319,24 +1394,29 @@ def _reproduce(args) -> int:
         concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="trajrep-figures") as pool,
     ):
         pending = []
-        for k in args.simulation:
+        try:
+            for k in args.simulation:
 
-            def phase(name, k=k):
-                bar.set_description(f"simulation {k}: {name}")
-                if name == "solving":
-                    bar.update()
+                def phase(name, k=k):
+                    bar.set_description(f"simulation {k}: {name}")
+                    if name == "solving":
+                        bar.update()
 
-            sim, sol, rec = run(k, method, args.samples, progress=phase, programs=args.programs)
-            bar.update()
-            certified = rec.get("error_certified")
-            pending.append((rec, pool.submit(_render, plot, sim, sol, certified, out, k)))
-        for rec, figures in pending:
-            bar.set_description(f"simulation {rec['simulation']}: plotting")
-            rec["figures"], seconds = figures.result()
-            _timings(args, rec, f", figures {_seconds(seconds)}")
-            written += rec["figures"]
-            records.append(rec)
-            bar.update()
+                sim, sol, rec = run(k, method, args.samples, progress=phase, programs=args.programs)
+                bar.update()
+                certified = rec.get("error_certified")
+                pending.append((rec, pool.submit(_render, plot, sim, sol, certified, out, k)))
+            for rec, figures in pending:
+                bar.set_description(f"simulation {rec['simulation']}: plotting")
+                rec["figures"], seconds = figures.result()
+                _timings(args, rec, f", figures {_seconds(seconds)}")
+                written += rec["figures"]
+                records.append(rec)
+                bar.update()
+        except BaseException:
+            # An interrupt or an error: the figures not yet drawn are not drawn.
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
     summary = {
         "trajrep": trajrep.__version__,
         "method": method.name,
@@ -1345,15 +1425,72 @@ def _reproduce(args) -> int:
         "exit_status": exit_status(records),
         "simulations": records,
     }
-    _write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    _write(out / "summary.json", json.dumps(summary, indent=2) + "\n", "--out")
     print(format_table(records))
     print(f"wrote {len(written)} figures and summary.json to {out}/")
     return exit_status(records)
 
 
+def start_bytes(problem: trajrep.Problem, solver: trajrep.AbstractSolver) -> int:
+    """A lower bound on the memory one start of a multistart batch takes: its initial
+    control (the perturbation and the start) and its :class:`trajrep.Solution` (the
+    histories, the control, the trajectories), before any of the solver's working memory.
+    """
+    grid, system = problem.grid, problem.system
+    nodes = grid.num_steps + 1
+    s = int(problem.task.num_components(system.output_dim))
+    history = history_length(solver.max_steps) if hasattr(solver, "max_steps") else 1
+    control = int(np.size(problem.u0))
+    floats = (
+        history * (1 + s)  # progress, error_history
+        + 3 * control  # the perturbation, the start, the solution's control
+        + nodes * (1 + system.control_dim + system.state_dim + 2 * system.output_dim)
+        + 3 * s
+        + 1
+    )
+    return floats * np.dtype(problem.u0.dtype).itemsize + 4 * 5  # and five int32 codes
+
+
+def device_memory() -> tuple[int | None, str]:
+    """The memory of the device a solve runs on: the bytes (``None`` where unknown) and
+    its name in words: a GPU's or TPU's own, a CPU's the machine's physical memory."""
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        limit = stats.get("bytes_limit")
+        return (int(limit) if limit else None), f"{device.platform.upper()} {device.id}"
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "machine"
+    except (OSError, ValueError, AttributeError):
+        return None, "machine"
+
+
+def _gib(x: float) -> str:
+    return f"{x / 2**30:.3g} GiB"
+
+
+def _check_memory(sim: trajrep.paper.Simulation, solver, multistart: int) -> None:
+    """Refuse a multistart batch that cannot fit: a :class:`UsageError` naming
+    ``--multistart`` when even :func:`start_bytes` times the starts exceed the device."""
+    if multistart <= 1:
+        return
+    have, device = device_memory()
+    each = start_bytes(sim.problem, solver)
+    need = multistart * each
+    if have is None or need <= have:
+        return
+    raise UsageError(
+        f"argument --multistart: {multistart} starts need at least {_gib(need)} "
+        f"({each / 2**10:.0f} KiB each at N = {sim.problem.grid.num_steps}: the starts and "
+        f"their solutions alone), more than the {device}'s {_gib(have)}; at most "
+        f"{have // each} starts could fit, fewer with the solver's working memory"
+    )
+
+
 def _solve(args) -> int:
     # The input checks first: a usage error is one line, with no progress bar around it.
-    prepare(args.simulation, args.method, args.samples, args.gamma, rho=args.rho)
+    sim, solver = prepare(args.simulation, args.method, args.samples, args.gamma, rho=args.rho)
+    _check_memory(sim, solver, args.multistart)
     with _progress_bar(3, args.quiet) as bar:
 
         def phase(name):
@@ -1376,7 +1513,7 @@ def _solve(args) -> int:
     _timings(args, rec)
     print(format_table([rec]))
     if args.json is not None:
-        _write(args.json, json.dumps(rec, indent=2) + "\n")
+        _write(args.json, json.dumps(rec, indent=2) + "\n", "--json")
     return exit_status([rec])
 
 
@@ -1384,7 +1521,7 @@ def _plan_list(args) -> int:
     rows = plan_problems()
     print(json.dumps(rows, indent=2) if args.json == "-" else format_plan_list(rows))
     if args.json not in (None, "-"):
-        _write(Path(args.json), json.dumps(rows, indent=2) + "\n")
+        _write(Path(args.json), json.dumps(rows, indent=2) + "\n", "--json")
     return EXIT_OK
 
 
@@ -1396,14 +1533,7 @@ def _plan(args) -> int:
         check_entry(problem, solver)
     except (TypeError, ValueError) as exc:
         raise UsageError(f"{name} with --solver {method.name}: {_one_line(exc)}") from None
-    out: Path | None = args.out
-    if out is not None:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UsageError(
-                f"argument --out: cannot create {str(out)!r}: {_one_line(exc)}"
-            ) from None
+    out: Path | None = args.out  # checked (and created) by _check_outputs
     drawing = out is not None or args.gif is not None
     with _progress_bar(2 + drawing, args.quiet) as bar:
         bar.set_description(f"{name}: compiling")
@@ -1442,7 +1572,7 @@ def _plan(args) -> int:
         if rec["gif"]:
             print(f"wrote {rec['gif']}")
         if args.json is not None:
-            _write(Path(args.json), json.dumps(rec, indent=2) + "\n")
+            _write(Path(args.json), json.dumps(rec, indent=2) + "\n", "--json")
     return EXIT_OK if rec["success"] else EXIT_UNSUCCESSFUL
 
 
@@ -1452,7 +1582,6 @@ def _plan_files(args, problem, sol) -> tuple[list[str], str | None]:
     import matplotlib
 
     matplotlib.use("Agg")  # headless; before pyplot is imported through trajrep.plot
-    import matplotlib.pyplot as plt
 
     from . import plot
 
@@ -1462,12 +1591,7 @@ def _plan_files(args, problem, sol) -> tuple[list[str], str | None]:
         figs = plot.planning_figures(problem, sol, name=args.name, inflation=inflation)
         for key, fig in figs.items():
             path = args.out / f"{args.name}_{key}.png"
-            try:
-                fig.savefig(path, dpi=100)
-            except OSError as exc:
-                raise UsageError(f"cannot write {str(path)!r}: {_one_line(exc)}") from None
-            finally:
-                plt.close(fig)
+            _save_png(fig, path, "--out")
             figures.append(path.name)
     if args.gif is not None:
         try:
@@ -1476,7 +1600,9 @@ def _plan_files(args, problem, sol) -> tuple[list[str], str | None]:
                 problem, sol, args.gif, name=args.name, inflation=inflation, frames=args.frames
             )
         except OSError as exc:
-            raise UsageError(f"cannot write {str(args.gif)!r}: {_one_line(exc)}") from None
+            raise UsageError(
+                f"argument --gif: cannot write {str(args.gif)!r}: {_one_line(exc)}"
+            ) from None
         gif = str(args.gif)
     return figures, gif
 
@@ -1489,11 +1615,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Returns:
         The exit status (:data:`EXIT_CODES`): 0 success, 3 a solve did not succeed
-        (``plan``: did not converge), 4 a result failed its certificate. Usage errors
-        (bad arguments, or trajrep's input checks rejecting the problem) print one line
-        on stderr and raise
-        ``SystemExit(2)``.
+        (``plan``: did not converge), 4 a result failed its certificate, 5 out of memory,
+        130 interrupted (the last two with one line on stderr). Usage errors (bad
+        arguments, output paths that cannot be written, trajrep's input checks rejecting
+        the problem) print one line on stderr and raise ``SystemExit(2)``.
     """
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("trajrep: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        if not _out_of_memory(exc):
+            raise
+        print(f"trajrep: out of memory: {_first_line(exc)} ({_MEMORY_HINT})", file=sys.stderr)
+        return EXIT_MEMORY
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     sub = parser.commands[args.command]
@@ -1501,11 +1640,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         _resolve_solve_arguments(args, sub)
     if args.command == "plan":
         _resolve_plan_arguments(args, sub)
-        if args.list or args.name is None:
-            try:
-                return _plan_list(args)  # nothing to compute: no process setup
-            except UsageError as exc:
-                sub.error(str(exc))
+    _check_outputs(args, sub)  # before anything is solved: no run lost to a bad path
+    if args.command == "plan" and (args.list or args.name is None):
+        try:
+            return _plan_list(args)  # nothing to compute: no process setup
+        except UsageError as exc:
+            sub.error(str(exc))
     # Float64 (the paper's errors fall by 10 decades), XLA:CPU's loop threshold unless
     # the user set XLA_FLAGS, the compilation cache unless opted out: trajrep._app.
     setup = setup_application(cache=not args.no_cache)
@@ -1518,3 +1658,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         sub.error(str(exc))
     _finish(args)
     return status
+
+
+_MEMORY_HINT = "try a smaller --multistart or --samples"
+
+
+def _out_of_memory(exc: BaseException) -> bool:
+    """Whether ``exc`` says an allocation failed: NumPy's ``MemoryError``, or XLA's
+    ``RESOURCE_EXHAUSTED`` (a JAX runtime error)."""
+    if isinstance(exc, MemoryError):
+        return True
+    return isinstance(exc, RuntimeError) and "RESOURCE_EXHAUSTED" in str(exc)
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    line = " ".join(lines[0].split()) if lines else type(exc).__name__
+    return line if len(line) <= 300 else line[:297] + "..."
