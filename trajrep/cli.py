@@ -1618,12 +1618,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         (``plan``: did not converge), 4 a result failed its certificate, 5 out of memory,
         130 interrupted (the last two with one line on stderr). Usage errors (bad
         arguments, output paths that cannot be written, trajrep's input checks rejecting
-        the problem) print one line on stderr and raise ``SystemExit(2)``.
+        the problem) print one line on stderr and raise ``SystemExit(2)``. Called without
+        ``argv`` (the console script, ``python -m trajrep``), an interrupt ends the process
+        at once (``os._exit(130)``): an XLA compilation may still run on its own threads,
+        and the interpreter's teardown under it can crash the process.
     """
     try:
         return _main(argv)
     except KeyboardInterrupt:
         print("trajrep: interrupted", file=sys.stderr)
+        if argv is None:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(EXIT_INTERRUPTED)
         return EXIT_INTERRUPTED
     except Exception as exc:
         if not _out_of_memory(exc):
