@@ -472,3 +472,24 @@ def test_start_bytes_is_the_size_of_a_start_and_its_solution(k, method):
     shapes = jax.eval_shape(lambda: trajrep.solve(sim.problem, solver))
     solution = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(shapes))
     assert cli.start_bytes(sim.problem, solver) == solution + 2 * sim.problem.u0.nbytes
+    # Sized at another N without building that grid.
+    small, _ = cli.prepare(k, cli.METHODS[method], 5)
+    assert cli.start_bytes(small.problem, solver, 20) == cli.start_bytes(sim.problem, solver)
+
+
+def test_start_bytes_of_a_legendre_control_does_not_grow_with_n():
+    method = cli.METHODS["flow-legendre"]
+    sim, solver = cli.prepare(1, method, 20)
+    assert np.shape(sim.problem.u0)[0] != 21  # coefficients, not samples
+    grow = cli.start_bytes(sim.problem, solver, 21) - cli.start_bytes(sim.problem, solver)
+    system = sim.problem.system
+    # One more node: ts, controls, states, outputs, desired; the coefficients stay.
+    assert grow == 8 * (1 + system.control_dim + system.state_dim + 2 * system.output_dim)
+
+
+def test_a_grid_that_cannot_fit_is_refused_before_it_is_built(capsys, monkeypatch):
+    no_solve(monkeypatch)
+    monkeypatch.setattr(cli, "device_memory", lambda: (16 * 2**30, "machine"))
+    # N = 10**9: the grid's nodes alone would be 8 GB, allocated before any check of theirs.
+    proc = trajrep_main(capsys, "solve", "1", "--samples", str(10**9), "--quiet")
+    one_line_error(proc, "argument --samples: N = 1000000000 needs at least", "16 GiB")

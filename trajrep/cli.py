@@ -24,8 +24,9 @@ up its own process in :func:`main`
 Exit status (:data:`EXIT_CODES`): 0 every solve converged, saturated or stopped at the
 grid's resolution (unresolved) and passed its certificate; 1 an internal error (a
 traceback); 2 a usage error, one line on stderr (a bad argument, an output path that
-cannot be written, a multistart batch that cannot fit in memory, or trajrep's input
-checks rejected the problem), all found before anything is solved; 3 a solve did not
+cannot be written, a solve that cannot fit in memory, or trajrep's input
+checks rejected the problem: found before anything is solved; or a write that fails
+later, e.g. on a full disk); 3 a solve did not
 succeed (stalled, max_steps, theta_max, diverged); 4 a solve succeeded but its result
 failed the certificate (:func:`trajrep.certify`); 5 out of memory; 130 interrupted
 (SIGINT), one line on stderr. 3 wins over 4. ``plan``: 0 converged, 3 any other end
@@ -112,8 +113,9 @@ EXIT_CODES = {
     EXIT_INTERNAL: "an internal error (a bug: the traceback is printed; please report it)",
     EXIT_USAGE: "usage error, one line on stderr: a bad argument, an output path that cannot "
     "be written (--out, --json, --gif: checked before anything is solved; or a write that "
-    "fails later, e.g. on a full disk), a --multistart batch that cannot fit in memory, or "
-    "trajrep's input checks rejected the problem (e.g. a K1-only method on Simulation 2)",
+    "fails later, e.g. on a full disk), a solve that cannot fit in memory (--multistart, "
+    "--samples), or trajrep's input checks rejected the problem (e.g. a K1-only method on "
+    "Simulation 2)",
     EXIT_UNSUCCESSFUL: "a solve did not succeed: it ended stalled, max_steps, theta_max, "
     "diverged or (plan) infeasible (the table's status and stop columns, or plan's summary, say "
     "how; reproduce and plan still write their files)",
@@ -1431,16 +1433,24 @@ def _reproduce(args) -> int:
     return exit_status(records)
 
 
-def start_bytes(problem: trajrep.Problem, solver: trajrep.AbstractSolver) -> int:
+def start_bytes(
+    problem: trajrep.Problem, solver: trajrep.AbstractSolver, num_steps: int | None = None
+) -> int:
     """A lower bound on the memory one start of a multistart batch takes: its initial
     control (the perturbation and the start) and its :class:`trajrep.Solution` (the
     histories, the control, the trajectories), before any of the solver's working memory.
+
+    ``num_steps``: for the same problem on a grid of ``num_steps`` intervals instead of its
+    own (so that a huge grid is sized without building it; a sampled control, one row per
+    node, grows with it).
     """
     grid, system = problem.grid, problem.system
-    nodes = grid.num_steps + 1
+    nodes = (grid.num_steps if num_steps is None else num_steps) + 1
     s = int(problem.task.num_components(system.output_dim))
     history = history_length(solver.max_steps) if hasattr(solver, "max_steps") else 1
-    control = int(np.size(problem.u0))
+    shape = np.shape(problem.u0)
+    sampled = bool(shape) and shape[0] == grid.num_steps + 1
+    control = int(np.prod(shape[1:]) * nodes if sampled else np.prod(shape))
     floats = (
         history * (1 + s)  # progress, error_history
         + 3 * control  # the perturbation, the start, the solution's control
@@ -1469,28 +1479,37 @@ def _gib(x: float) -> str:
     return f"{x / 2**30:.3g} GiB"
 
 
-def _check_memory(sim: trajrep.paper.Simulation, solver, multistart: int) -> None:
-    """Refuse a multistart batch that cannot fit: a :class:`UsageError` naming
-    ``--multistart`` when even :func:`start_bytes` times the starts exceed the device."""
-    if multistart <= 1:
-        return
+def _check_memory(problem: trajrep.Problem, solver, samples: int, multistart: int) -> None:
+    """Refuse a solve that cannot fit, before the grid is built: a :class:`UsageError`
+    naming ``--multistart`` (or ``--samples`` for one start) when even :func:`start_bytes`
+    at ``samples`` intervals times the starts exceeds the device's memory."""
     have, device = device_memory()
-    each = start_bytes(sim.problem, solver)
+    each = start_bytes(problem, solver, samples)
     need = multistart * each
     if have is None or need <= have:
         return
+    alone = "the start and its solution alone"
+    if multistart > 1:
+        raise UsageError(
+            f"argument --multistart: {multistart} starts need at least {_gib(need)} "
+            f"({each / 2**10:.0f} KiB each at N = {samples}: {alone}), more than the "
+            f"{device}'s {_gib(have)}; at most {have // each} starts could fit, fewer with "
+            "the solver's working memory"
+        )
     raise UsageError(
-        f"argument --multistart: {multistart} starts need at least {_gib(need)} "
-        f"({each / 2**10:.0f} KiB each at N = {sim.problem.grid.num_steps}: the starts and "
-        f"their solutions alone), more than the {device}'s {_gib(have)}; at most "
-        f"{have // each} starts could fit, fewer with the solver's working memory"
+        f"argument --samples: N = {samples} needs at least {_gib(need)} ({alone}), more than "
+        f"the {device}'s {_gib(have)}"
     )
 
 
 def _solve(args) -> int:
     # The input checks first: a usage error is one line, with no progress bar around it.
-    sim, solver = prepare(args.simulation, args.method, args.samples, args.gamma, rho=args.rho)
-    _check_memory(sim, solver, args.multistart)
+    # The memory a solve needs, from the problem's dimensions on a small grid (a huge one
+    # would take the memory it is checked for).
+    small = min(args.samples, 64)
+    small, solver = prepare(args.simulation, args.method, small, args.gamma, rho=args.rho)
+    _check_memory(small.problem, solver, args.samples, args.multistart)
+    prepare(args.simulation, args.method, args.samples, args.gamma, rho=args.rho)
     with _progress_bar(3, args.quiet) as bar:
 
         def phase(name):
