@@ -400,14 +400,17 @@ def test_unwritable_json_and_out_are_refused_before_the_solve(a_file, capsys, mo
     assert a_file.read_text() == "not a directory"
 
 
-@pytest.mark.skipif(os.access("/sys", os.W_OK) and not os.path.isdir("/sys/class"), reason="")
+@pytest.mark.skipif(not os.path.isdir("/sys"), reason="no /sys (Linux's sysfs) here")
 def test_a_read_only_out_directory_is_refused_before_the_solve(capsys, monkeypatch):
-    # /sys exists and takes no new files, root's included (a probe file is tried there).
+    # Linux's /sys exists and takes no new files, root's included (tried first).
+    probe = "/sys/trajrep-probe"
     try:
-        open("/sys/trajrep-probe", "w").close()
-        pytest.skip("/sys takes files here")
+        open(probe, "x").close()
     except OSError:
         pass
+    else:
+        os.unlink(probe)
+        pytest.skip("/sys takes new files here")
     no_solve(monkeypatch)
     proc = trajrep_main(capsys, "reproduce", "1", "--samples", "20", "--out", "/sys")
     one_line(proc, 2, "trajrep reproduce: error: ", "argument --out: cannot write into '/sys'")
