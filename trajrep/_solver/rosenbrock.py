@@ -133,6 +133,14 @@ class _StiffPart(eqx.Module):
     row: Array | None = None  # (r,): the weight of each output's residual rows in H_c
 
 
+def safe_sqrt(x: Array) -> Array:
+    """``sqrt(x)`` for ``x >= 0`` whose derivative at ``x = 0`` is 0, not ``inf``: the
+    reverse pass of a plain ``sqrt`` at 0 multiplies its cotangent by ``inf`` (``NaN``
+    even for a zero cotangent), which would leak into every gradient of the flow."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
 def fraction_realised(fall: Array, e: Array) -> Array:
     """``ρ = 1^T fall / 1^T e``: the fraction of ``γ`` a damped flow realises, where ``fall``
     is ``Γ (Γ + ε²)^{-1} e``. At ``e_T = 0`` exactly (an exact solution) it is 1, not 0/0:
@@ -276,7 +284,8 @@ class FlowModel(eqx.Module):
         if self.sampled:
             m = self.shape[-1]
             H = part.H + (mu * mass)[:, None, None] * jnp.eye(m, dtype=part.H.dtype)
-            D = jnp.sqrt(part.row)[None, :, None] * part.D
+            # A component with c_i <= 0 has weight 0 (its sqrt must not carry an inf derivative).
+            D = safe_sqrt(part.row)[None, :, None] * part.D
             return lq_factor(part.F, part.P, part.Q, D, H, part.O)
         flat = jnp.broadcast_to(mass[:, None], self.shape).ravel()
         # The lower factor alone (an array, as lax.cond carries it), not scipy's (c, lower).
@@ -297,8 +306,8 @@ class FlowModel(eqx.Module):
         """``|J_R dx|``: how far ``dx`` moves the (task-weighted) residual, linearised."""
         if self.sampled:
             dq = linear_response(part.F, part.P, part.Q, dx.reshape(self.shape))
-            return jnp.sqrt(jnp.sum(jnp.einsum("kri,ki->kr", part.D, dq) ** 2))
-        return jnp.sqrt(jnp.sum((part.JR @ dx) ** 2))
+            return safe_sqrt(jnp.sum(jnp.einsum("kri,ki->kr", part.D, dq) ** 2))
+        return safe_sqrt(jnp.sum((part.JR @ dx) ** 2))
 
 
 def _strict_lower(rows: tuple, s: int) -> Array:

@@ -160,7 +160,8 @@ class ThetaFlow(AbstractSolver):
         dtheta: fixed Δθ; ``None`` means adaptive (a ``PIDController``).
         rtol, atol: tolerances of the adaptive θ integrator; ``None``: ``3e-3`` on the
             output-space error of :class:`~trajrep.RosenbrockW` (relative to the
-            residual; no ``atol``), ``1e-6`` / ``1e-9`` for an explicit solver.
+            residual; no ``atol``), ``1e-6`` with ``stop_rules=False`` (the form to
+            differentiate: see Gradients), ``1e-6`` / ``1e-9`` for an explicit solver.
         dtheta_min: the solve ends as stalled when the adaptive ``Δθ`` must fall below
             ``dtheta_min / γ`` (one step would lower ``e_T`` by less than a fraction
             ``dtheta_min``). ``"auto"`` (default): ``0.01`` for an explicit solver,
@@ -190,6 +191,17 @@ class ThetaFlow(AbstractSolver):
         stop_rules: ``False`` integrates to ``theta_max`` exactly, with no
             early stop (and no ``dtheta_min``): the flow map at a fixed θ, the
             form to differentiate through with ``jax.grad``.
+
+    Gradients. ``jax.grad`` through ``ThetaFlow(..., theta_max=θ, stop_rules=False)`` is
+    the reverse pass of the discrete computation. With a fixed ``dtheta`` it is the exact
+    derivative of that computation (central differences agree to rounding). With an
+    adaptive ``Δθ`` the step sizes are held as constants (diffrax does not differentiate
+    its step-size controller), while finite differences of the same flow also move them:
+    both approximate the derivative of the flow map to about the integration error, so
+    the tolerance sets the gradient's accuracy. At RosenbrockW's stop-rule tolerance
+    (``3e-3``) the flow map itself can be off by several per cent and its gradient by
+    more (a sign, for a small component), hence the tighter ``1e-6`` by default without
+    stop rules; give ``rtol`` explicitly to trade accuracy for steps.
     """
 
     gamma: float | Array = 1.0
@@ -488,8 +500,11 @@ class ThetaFlow(AbstractSolver):
         if fixed:
             controller, dt0 = diffrax.ConstantStepSize(), self.dtheta
         else:
+            # Without stop rules (the form to differentiate) a tighter default: the
+            # gradient is only as accurate as the integration (see Gradients).
+            default_rtol = 3e-3 if self.stop_rules else 1e-6
             controller = diffrax.PIDController(
-                rtol=3e-3 if self.rtol is None else self.rtol,
+                rtol=default_rtol if self.rtol is None else self.rtol,
                 atol=0.0 if self.atol is None else self.atol,
                 pcoeff=0.3,
                 icoeff=0.4,
