@@ -252,3 +252,144 @@ def test_flow_gradient_matches_finite_differences(flow_case):
     # Fixed Δθ: the exact derivative of the discrete flow map (FD agrees to ~1e-9). Adaptive:
     # the step-size controller's own dependence on φ is not differentiated (~1e-6).
     _assert_matches_fd(_flat(grad), fd, rtol=FD_RTOL if kind == "adaptive" else 1e-7)
+
+
+# ------------------------------------------- a vector task map (K2) through the flow
+
+
+@pytest.fixture(scope="module", params=["fixed", "adaptive"])
+def vector_flow_case(request):
+    # The paper's Simulation 2 (unicycle, K2: one error component per state): the linearly
+    # implicit default θ integrator weights each component's Gauss-Newton block by
+    # sqrt(max(c_i, 0)), and a component with c_i <= 0 made that sqrt(0) put NaN into
+    # every gradient. Fixed Δθ: the exact derivative of the discrete map. Adaptive (the
+    # default controller): the step sizes are held, not differentiated.
+    sim = trajrep.paper.simulation(2, num_steps=20)
+    options = dict(dtheta=0.05, max_steps=10) if request.param == "fixed" else {}
+    solver = sim.solver(theta_max=0.5, stop_rules=False, **options)
+
+    def final_error(q0):
+        sol = trajrep.solve(eqx.tree_at(lambda pr: pr.q0, sim.problem, q0), solver)
+        return jnp.sum(sol.error_final)
+
+    value_and_grad = jax.jit(jax.value_and_grad(final_error))
+    q0 = _real([0.0, -1.0, 0.0])
+    value, grad = value_and_grad(q0)
+    return request.param, value_and_grad, q0, value, grad
+
+
+def test_flow_gradient_of_a_vector_task_map_is_finite_and_matches_fd(vector_flow_case):
+    kind, value_and_grad, q0, value, grad = vector_flow_case
+    assert np.all(np.isfinite(grad)) and np.all(grad != 0.0)
+    # Central differences of the same jitted flow, h = 1e-5 (the value is smooth in q0 to
+    # ~1e-12 here, so the FD error is ~1e-7 relative).
+    h = 1e-5
+    fd = np.array(
+        [
+            (float(value_and_grad(q0.at[i].add(h))[0]) - float(value_and_grad(q0.at[i].add(-h))[0]))
+            / (2 * h)
+            for i in range(q0.size)
+        ]
+    )
+    if kind == "fixed":
+        np.testing.assert_allclose(grad, fd, rtol=1e-6)
+    else:
+        # FD also moves the adaptive steps, which the gradient holds: both approximate the
+        # flow map's derivative to about the θ integrator's tolerance (1e-6 without stop
+        # rules), so they agree to ~1e-4 relative to the gradient's size, not digit for
+        # digit (at the stop-rule tolerance 3e-3 they part by 16 %).
+        assert np.linalg.norm(grad - fd) <= 1e-3 * np.linalg.norm(fd), (grad, fd)
+        # And an independent value: K2 makes every component follow the decay law (11),
+        # e_T(θ) = e_T(0) exp(-γθ), so d e_T(θ)/d q0 = exp(-γθ) d e_T(0)/d q0 (one rollout).
+        problem = trajrep.paper.simulation(2, num_steps=20).problem
+
+        def initial_error(q):
+            pr = eqx.tree_at(lambda pr: pr.q0, problem, q)
+            return jnp.sum(trajrep.RK4().errors(pr, pr.u0)[0])
+
+        law = np.exp(-4.0 * 0.5) * np.asarray(jax.grad(initial_error)(q0))
+        assert np.linalg.norm(grad - law) <= 1e-3 * np.linalg.norm(law), (grad, law)
+
+
+# --------------------------------------- every solver's gradient through trajrep.solve
+
+ITERATIVE = {
+    "GaussNewton": trajrep.GaussNewton(),
+    "LevenbergMarquardt": trajrep.LevenbergMarquardt(),
+    "MultipleShooting": trajrep.MultipleShooting(),
+    # Converged tightly: L-BFGS's default gtol leaves p* (and FD across its solves) ~1e-3 off.
+    "OptaxMinimiser": trajrep.OptaxMinimiser(max_steps=1000, gtol=1e-12, ftol=0.0),
+    "InteriorPoint": trajrep.InteriorPoint(),
+}
+
+
+def _penalised_case(num_steps=20):
+    """Simulation 1 with ρ > 0 and ``(q0, l1) -> final tracking error`` of a solve."""
+    problem = _regularised(num_steps)
+
+    def with_params(params):
+        q0, l1 = params
+        return eqx.tree_at(lambda pr: (pr.q0, pr.system.l1), problem, (q0, l1))
+
+    return with_params, (_real([0.1, -0.2, 0.0, 0.0]), _real(0.5))
+
+
+@pytest.mark.parametrize("name", list(ITERATIVE))
+def test_every_solvers_gradient_is_right_or_a_clear_error(name):
+    # jax.grad of trajrep.solve through an iterative solver: a TypeError at trace time that
+    # says what to use (not JAX's "Reverse-mode differentiation does not work for
+    # lax.while_loop" from deep inside, and not a derivative of the iterates in forward
+    # mode). The θ-flow's gradients are the flow tests above.
+    solver = ITERATIVE[name]
+    with_params, params = _penalised_case()
+
+    def final(params):
+        return trajrep.solve(with_params(params), solver).tracking_error_final[0]
+
+    expected = "not supported" if name == "InteriorPoint" else "trajrep.implicit_solve"
+    with pytest.raises(TypeError, match=f"{name}'s iterations .* not differentiable") as info:
+        jax.grad(final)(params)
+    assert expected in str(info.value)
+    with pytest.raises(TypeError, match="not differentiable"):
+        jax.jvp(final, (params,), (params,))
+    if name in ("InteriorPoint", "LevenbergMarquardt"):  # LM: the implicit tests above
+        return
+    # What the message names instead: the implicit gradient, against central differences
+    # of the same jitted solve (h = 1e-4 relative; agreement to 1e-5 as for LM above).
+    # L-BFGS's solves stop on a gradient test and FD across them is noisier (~5e-5), while
+    # its implicit gradient is LM's to ~1e-8: 1e-4 for it.
+    rtol = 1e-4 if name == "OptaxMinimiser" else FD_RTOL
+
+    def implicit(params):
+        sol = trajrep.implicit_solve(with_params(params), solver)
+        return sol.tracking_error_final[0], sol.status
+
+    value_and_grad = jax.jit(jax.value_and_grad(implicit, has_aux=True))
+    (_, status), grad = value_and_grad(params)
+    assert int(status) == trajrep.Status.CONVERGED
+    fd = _central_differences(lambda p: value_and_grad(p)[0][0], params)
+    _assert_matches_fd(_flat(grad), fd, rtol)
+
+
+def test_implicit_solve_refuses_an_unconverged_solve():
+    # An LM solve cut short by its budget has no stationary point: the gradient raises
+    # (at run time, naming how the solve ended) instead of returning a wrong number; the
+    # forward pass alone still returns the solution with its status.
+    with_params, params = _penalised_case()
+    solver = trajrep.LevenbergMarquardt(max_steps=2)
+    sol = trajrep.implicit_solve(with_params(params), solver)
+    assert sol.status == trajrep.Status.MAX_STEPS
+
+    def final(params):
+        return trajrep.implicit_solve(with_params(params), solver).tracking_error_final[0]
+
+    with pytest.raises(Exception, match="implicit_solve: no gradient: the solve ended max_steps"):
+        jax.block_until_ready(jax.grad(final)(params))
+
+
+def test_implicit_solve_refuses_a_constrained_problem():
+    problem = _regularised(num_steps=10)
+    cons = trajrep.Constraints(state_dim=4, control_dim=1, u_upper=1.0)
+    constrained = eqx.tree_at(lambda pr: pr.constraints, problem, cons, is_leaf=lambda x: x is None)
+    with pytest.raises(TypeError, match="implicit_solve .* constraints"):
+        implicit_solve(constrained, trajrep.InteriorPoint())

@@ -118,7 +118,9 @@ def test_new_method_through_implicit_solve(penalised):
         return trajrep.implicit_solve(pr, solver).tracking_error_final[0]
 
     rho = jnp.asarray(0.1)
-    g_gd = jax.grad(value)(rho, GradientDescent(gtol=1e-9, max_steps=4000))
+    # gtol 1e-8: the descent converges (at 1e-9 it runs out of budget, and implicit_solve
+    # refuses the gradient of an unconverged solve).
+    g_gd = jax.grad(value)(rho, GradientDescent(gtol=1e-8, max_steps=4000))
     g_lm = jax.grad(value)(rho, trajrep.LevenbergMarquardt())
     h = 1e-4
     fd = (

@@ -36,9 +36,9 @@ definite at the minimum, and a solver that reaches ``∇Φ = 0``
 is approached with ``||alpha|| -> 0`` along an ill-conditioned valley and the
 flow stops where the decay law fails, not where anything is stationary, so
 there is no cheap derivative of where it stopped; differentiate that flow at
-a fixed θ instead (the first route). Nothing here checks convergence for
-you: look at ``Solution.status`` — an unconverged ``p`` gives a gradient of
-nothing in particular.
+a fixed θ instead (the first route). The backward pass refuses a solve that
+did not converge (an unconverged ``p`` would give a gradient of nothing in
+particular): it raises a runtime error that names how the solve ended.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ from jaxtyping import Array
 from ._integrate import AbstractIntegrator
 from ._linalg import conjugate_gradient
 from ._problem import Problem, check_initial_control
-from ._solution import Solution, build_solution
+from ._solution import Solution, Status, StopReason, build_solution
 from ._solve import check_entry
 from ._solver import AbstractSolver, LevenbergMarquardt
 
@@ -75,15 +75,30 @@ def _argmin(problem, solver, p0, rtol, max_iter):
 def _argmin_fwd(perturbed, problem, solver, p0, rtol, max_iter):
     del perturbed
     sol = solver.run(problem, p0)
-    return sol, sol.control
+    return sol, (sol.control, sol.status, sol.reason)
+
+
+# One message per stop rule, in StopReason's order (the runtime error's branch index).
+_NOT_CONVERGED = tuple(
+    f"trajrep.implicit_solve: no gradient: the solve ended {r.status.name.lower()} "
+    f"({r.message}), and the implicit gradient needs a converged stationary point; give "
+    "the solver a larger max_steps or looser tolerances, or make the objective well posed "
+    "(a control penalty rho > 0 on a tracking problem)"
+    for r in StopReason
+)
 
 
 @_argmin.def_bwd
-def _argmin_bwd(p_star, grad_sol, perturbed, problem, solver, p0, rtol, max_iter):
+def _argmin_bwd(residuals, grad_sol, perturbed, problem, solver, p0, rtol, max_iter):
     del p0
+    p_star, status, reason = residuals
     p_bar = grad_sol.control
     if p_bar is None:  # only non-control outputs were differentiated (they carry none)
         return jax.tree_util.tree_map(lambda _: None, perturbed)
+    # A solve that did not converge has no stationary point to differentiate: refuse
+    # (a runtime error, as the status is only known when the program runs).
+    index = jnp.clip(reason, 0, len(_NOT_CONVERGED) - 1)
+    p_bar = eqx.branched_error_if(p_bar, status != Status.CONVERGED, index, _NOT_CONVERGED)
     integrator = solver.integrator
     # H v by forward-over-reverse; linearise once so every CG step reuses the primal.
     _, hvp = jax.linearize(lambda p: _stationarity(problem, integrator, p), p_star)
@@ -152,7 +167,10 @@ def implicit_solve(
 
     Use it when the solve converges (``sol.status == Status.CONVERGED``) to a
     minimum of a well-posed objective: ``ρ > 0`` on a tracking problem, or a
-    reproduction problem whose minimum is isolated. For a θ-flow — saturated,
+    reproduction problem whose minimum is isolated. The backward pass refuses
+    any other status: differentiating a solve that did not converge raises a
+    runtime error (``equinox``'s, at the gradient's evaluation) that names how
+    the solve ended; the forward pass alone never raises. For a θ-flow — saturated,
     stopped early, or ``ρ = 0`` — differentiate :func:`trajrep.solve` with
     ``ThetaFlow(..., theta_max=θ, stop_rules=False)`` instead: it is exact
     for the flow map at that θ, at the price of a reverse pass through the
@@ -176,6 +194,10 @@ def implicit_solve(
     Returns:
         A :class:`Solution`, as from :func:`trajrep.solve`.
 
+    Raises:
+        TypeError: a problem with constraints (a constrained optimum is not a
+            stationary point of ``Φ``; its gradient is not supported).
+
     Example:
         >>> def final_tracking_error(l1):
         ...     pr = eqx.tree_at(lambda pr: pr.system.l1, problem, l1)
@@ -184,6 +206,12 @@ def implicit_solve(
     """
     solver = LevenbergMarquardt() if solver is None else solver
     check_entry(problem, solver)
+    if problem.constraints is not None:
+        raise TypeError(
+            "trajrep.implicit_solve differentiates an unconstrained stationary point "
+            "(grad e_T = 0), and this problem has constraints (problem.constraints): "
+            "gradients of a constrained solve are not supported"
+        )
     if not linear_solver_rtol > 0:
         raise ValueError(f"linear_solver_rtol must be positive; got {linear_solver_rtol!r}")
     if int(max_cg_iter) < 1:

@@ -10,7 +10,7 @@ from jaxtyping import Array
 from ._checks import once_per_object, recheck
 from ._problem import Problem, check_initial_control
 from ._solution import Solution, Status, StopReason
-from ._solver import AbstractSolver, ThetaFlow
+from ._solver import AbstractIterativeSolver, AbstractSolver, ThetaFlow
 
 
 def check_entry(problem: Problem, solver: AbstractSolver, *, batched_problem: bool = False):
@@ -73,6 +73,10 @@ def solve(
     Raises:
         TypeError, ValueError: bad input, before anything is traced, naming the
             parameter, what was expected and what was given.
+        TypeError: when differentiated (``jax.grad``, ``jax.jvp``, ...) with an iterative
+            solver (every solver but :class:`ThetaFlow`), at trace time: its iterations
+            are a ``lax.while_loop``; the message says what to use instead
+            (:func:`trajrep.implicit_solve`, or ``ThetaFlow(..., stop_rules=False)``).
     """
     solver = ThetaFlow() if solver is None else solver
     check_entry(problem, solver)
@@ -113,4 +117,41 @@ def raise_unless_successful(sol: Solution) -> Solution:
 
 @eqx.filter_jit
 def _solve(problem, solver, p0):
+    if isinstance(solver, AbstractIterativeSolver):
+        return _iterations(problem, solver, p0)
     return solver.run(problem, p0)
+
+
+def not_differentiable_message(solver: AbstractSolver) -> str:
+    """Why ``trajrep.solve`` refuses to differentiate ``solver``, and what to use instead."""
+    name = type(solver).__name__
+    head = (
+        f"trajrep.solve: {name}'s iterations (a lax.while_loop) are not differentiable "
+        "through trajrep.solve (JAX cannot reverse-differentiate the loop, and forward mode "
+        "would differentiate the iterates, not the solution); "
+    )
+    if solver.supports_constraints:
+        return head + (
+            f"gradients of a {name} solve are not supported: trajrep.implicit_solve "
+            "differentiates an unconstrained stationary point (grad e_T = 0), which a "
+            "constrained optimum is not. Without constraints, use "
+            "trajrep.implicit_solve(problem, trajrep.LevenbergMarquardt())."
+        )
+    return head + (
+        f"use trajrep.implicit_solve(problem, {name}(...)) instead (the implicit function "
+        "theorem at the converged solution: it needs a converged solve of a well-posed "
+        "objective, e.g. a control penalty rho > 0 on a tracking problem), or "
+        "trajrep.ThetaFlow(..., stop_rules=False) to differentiate the flow at a fixed theta."
+    )
+
+
+@eqx.filter_custom_jvp
+def _iterations(problem, solver, p0):
+    """``solver.run``, whose derivative (forward or reverse) is a clear error at trace
+    time instead of JAX's message from deep inside (or a derivative of the iterates)."""
+    return solver.run(problem, p0)
+
+
+@_iterations.def_jvp
+def _iterations_jvp(primals, tangents):
+    raise TypeError(not_differentiable_message(primals[1]))
