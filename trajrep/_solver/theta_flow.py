@@ -198,10 +198,12 @@ class ThetaFlow(AbstractSolver):
     adaptive ``Δθ`` the step sizes are held as constants (diffrax does not differentiate
     its step-size controller), while finite differences of the same flow also move them:
     both approximate the derivative of the flow map to about the integration error, so
-    the tolerance sets the gradient's accuracy. At RosenbrockW's stop-rule tolerance
-    (``3e-3``) the flow map itself can be off by several per cent and its gradient by
-    more (a sign, for a small component), hence the tighter ``1e-6`` by default without
-    stop rules; give ``rtol`` explicitly to trade accuracy for steps.
+    the tolerance sets the gradient's accuracy. RosenbrockW's stop-rule tolerance
+    (``3e-3`` per step) is too loose for that: the local errors add up over the steps, and
+    a small gradient component can come out with the wrong sign. Hence the tighter
+    ``1e-6`` by default without stop rules (many more steps; give ``rtol`` to trade
+    accuracy for steps), and check that ``sol.status`` is ``THETA_MAX``: a flow that ran
+    out of ``max_steps`` stopped short of ``theta_max``.
     """
 
     gamma: float | Array = 1.0
