@@ -40,7 +40,7 @@ def test_smooth_flow_solution_is_certified():
 def test_certificate_tolerance_is_respected():
     """The same smooth control fails a tolerance below its (tiny, nonzero) RK4 error."""
     problem = trajrep.paper.simulation(2, 50).problem
-    cert = certify(problem, problem.u0, tolerance=0.0)
+    cert = certify(problem, problem.u0, gap_rtol=0.0, gap_atol=0.0)
     assert float(cert.relative_gap) > 0
     assert not bool(cert.ok)
     assert bool(certify(problem, problem.u0).ok)

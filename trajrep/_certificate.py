@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from ._checks import check_int, check_nonnegative, check_positive
 from ._integrate import RK4, AbstractIntegrator
 from ._problem import Problem
 
@@ -36,16 +37,20 @@ class Certificate(eqx.Module):
         error_solver: the tracking error ``e_T`` (no penalty) the solver sees,
             RK4 on the sample grid, shape ``(s,)``.
         error_certified: the same quantity from the accurate re-integration.
-        relative_gap: ``|sum(certified) - sum(solver)| / max(sum(certified), atol)``.
-        ok: ``relative_gap <= tolerance`` (and everything finite).
-        tolerance: the tolerance ``ok`` was judged against.
+        gap: ``|sum(certified) - sum(solver)|``.
+        relative_gap: ``gap / max(sum(certified), atol)``.
+        ok: ``gap <= gap_atol + gap_rtol * sum(solver)`` (and everything finite).
+        gap_rtol, gap_atol: the tolerances ``ok`` was judged against (``gap_atol``
+            resolved to a number).
     """
 
     error_solver: Float[Array, " s"]
     error_certified: Float[Array, " s"]
+    gap: Float[Array, ""]
     relative_gap: Float[Array, ""]
     ok: Bool[Array, ""]
-    tolerance: Float[Array, ""]
+    gap_rtol: Float[Array, ""]
+    gap_atol: Float[Array, ""]
 
     def __repr__(self) -> str:
         try:
@@ -53,8 +58,9 @@ class Certificate(eqx.Module):
                 verdict = "ok" if bool(self.ok) else "FAIL"
                 return (
                     f"Certificate({verdict}: e_T {float(jnp.sum(self.error_solver)):.6g} on the "
-                    f"grid, {float(jnp.sum(self.error_certified)):.6g} re-integrated, relative "
-                    f"gap {float(self.relative_gap):.2g} (tolerance {float(self.tolerance):.2g}))"
+                    f"grid, {float(jnp.sum(self.error_certified)):.6g} re-integrated, gap "
+                    f"{float(self.gap):.2g}, relative {float(self.relative_gap):.2g} (tolerance "
+                    f"{float(self.gap_atol):.2g} + {float(self.gap_rtol):.2g} e_T))"
                 )
         except Exception:  # traced or abstract: equinox's field view
             pass
@@ -108,7 +114,8 @@ def certify(
     *,
     rtol: float = 1e-10,
     atol: float = 1e-12,
-    tolerance: float = 1e-3,
+    gap_rtol: float = 1e-3,
+    gap_atol: float | None = None,
     integrator: AbstractIntegrator | None = None,
     max_steps: int = 4096,
 ) -> Certificate:
@@ -122,22 +129,44 @@ def certify(
     sides use the same quadrature on purpose: what is certified is the state
     integration, the part a grid-exploiting control abuses.
 
+    The verdict has an absolute and a relative part, ``|e_certified - e_T| <= gap_atol +
+    gap_rtol * e_T``: a control that tracks closely (a small ``e_T``) is judged against the
+    task's own scale, not against its tiny error alone.
+
     Args:
         problem: the :class:`~trajrep.Problem`.
         p: control parameters (e.g. ``solution.control``).
         rtol, atol: tolerances of the accurate re-integration.
-        tolerance: the largest relative gap that counts as ``ok``.
+        gap_rtol: the relative part of the largest gap that counts as ``ok`` (default
+            ``1e-3``, a thousandth of the solver's error).
+        gap_atol: its absolute part, in units of ``e_T``; ``None`` (default) means
+            ``1e-10 * max(1/2 ∫ y_d^T W y_d dt, e_T)``, negligible on the task's own scale
+            (``1e-10`` of the error of the zero output).
         integrator: the solver's integrator (default :class:`~trajrep.RK4`).
         max_steps: step budget of the accurate re-integration, per sample interval.
 
     Returns:
         A :class:`Certificate`. Traceable (``jax.jit``/``jax.vmap``).
     """
+    check_positive("rtol", rtol)
+    check_positive("atol", atol)
+    check_nonnegative("gap_rtol", gap_rtol)
+    if gap_atol is not None:
+        check_nonnegative("gap_atol", gap_atol)
+    check_int("max_steps", max_steps)
     integrator = RK4() if integrator is None else integrator
     accurate = _IntervalByInterval(rtol=rtol, atol=atol, max_steps=max_steps)
     e_solver, _ = integrator.tracking_errors(problem, p)
     e_true, _ = accurate.tracking_errors(problem, p)
     a, b = jnp.sum(e_solver), jnp.sum(e_true)
-    gap = jnp.abs(b - a) / jnp.maximum(jnp.abs(b), atol)
-    ok = jnp.isfinite(gap) & (gap <= tolerance)
-    return Certificate(e_solver, e_true, gap, ok, jnp.asarray(tolerance, dtype=gap.dtype))
+    if gap_atol is None:
+        grid = problem.grid
+        zeros = jnp.zeros((grid.num_steps + 1, problem.system.output_dim), a.dtype)
+        scale = jnp.sum(problem.task.errors(grid.ts, grid.trapezoid_weights, zeros))
+        gap_atol = 1e-10 * jnp.maximum(scale, a)
+    gap_atol = jnp.asarray(gap_atol, a.dtype)
+    gap_rtol = jnp.asarray(gap_rtol, a.dtype)
+    gap = jnp.abs(b - a)
+    relative = gap / jnp.maximum(jnp.abs(b), atol)
+    ok = jnp.isfinite(gap) & (gap <= gap_atol + gap_rtol * jnp.abs(a))
+    return Certificate(e_solver, e_true, gap, relative, ok, gap_rtol, gap_atol)
