@@ -119,8 +119,9 @@ def test_car_lane_change_ends_with_a_precise_reason_and_exact_start_converges():
     default = jnp.asarray(trajrep.ThetaFlow().damping)
     implicit = trajrep.ThetaFlow(gamma=4.0, damping=default, **IMPLICIT)
     sol = trajrep.solve(problem, implicit)
-    # Either the target, or a named saturation rule on this ill-conditioned admissible task.
-    assert int(sol.status) in (trajrep.Status.CONVERGED, trajrep.Status.SATURATED), sol.message
+    # Either the target, or stopped short of it: the task is admissible, never "saturated".
+    reasons = (trajrep.StopReason.TARGET, trajrep.StopReason.STOPPED_SHORT)
+    assert int(sol.reason) in reasons, sol.message
     assert float(sol.error_final[0]) <= 1e-5 * float(sol.error_initial[0])
     # With a smaller singularity-robust damping it reaches the target.
     small = jnp.asarray(1e-10)
@@ -140,9 +141,8 @@ def test_car_lane_change_ends_with_a_precise_reason_and_exact_start_converges():
 def test_car_figure_eight_from_a_straight_line_names_why_it_stopped():
     problem = figure_eight(100)
     sol = trajrep.solve(problem, trajrep.ThetaFlow(gamma=4.0, **IMPLICIT))
-    assert int(sol.status) in (
-        trajrep.Status.CONVERGED, trajrep.Status.SATURATED, trajrep.Status.UNRESOLVED,
-    ), sol.message  # fmt: skip
+    # The figure-eight is admissible: the target, the grid's limit, or stopped short of it.
+    assert sol.reason_name in ("target", "grid", "stopped_short"), sol.message
     assert float(sol.error_final[0]) < 0.05 * float(sol.error_initial[0])
     assert len(sol.message) > 20
 

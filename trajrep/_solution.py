@@ -21,9 +21,11 @@ class Status(enum.IntEnum):
     """How a solve ended. Compare with ``sol.status == Status.CONVERGED``."""
 
     CONVERGED = 0
-    """A convergence test passed (``sol.reason`` says which)."""
+    """A convergence test passed (``sol.reason`` says which), whatever rule noticed it: an
+    iterative method that stalls or runs out of budget at an optimum ends converged."""
     SATURATED = 1
-    """The error stopped falling at the rate of the decay law (11): a plateau ``e* > 0``."""
+    """The error stopped falling at the rate of the decay law (11) at a plateau ``e* > 0``:
+    the Gauss-Newton model at the end reaches no much lower error either."""
     MAX_STEPS = 2
     """The step or iteration budget (``max_steps``) was used up."""
     DIVERGED = 3
@@ -31,8 +33,9 @@ class Status(enum.IntEnum):
     THETA_MAX = 4
     """The θ-flow ran to ``theta_max`` without meeting another stop rule."""
     STALLED = 5
-    """The method could not make progress: the adaptive Δθ fell below its floor, or the
-    damping of an iterative method exceeded its limit (no step lowers the objective)."""
+    """The method could not make progress: the adaptive Δθ fell below its floor, the
+    damping of an iterative method exceeded its limit (no step lowers the objective) away
+    from an optimum, or the θ-flow slowed down short of an error it could still reach."""
     UNRESOLVED = 6
     """The grid no longer resolves the control: the discrete error and a finer
     re-integration of the same control part by more than ``grid_tolerance``."""
@@ -84,6 +87,8 @@ class StopReason(enum.IntEnum):
     GRID = 14
     KKT = 15
     INFEASIBLE = 16
+    STOPPED_SHORT = 17
+    STATIONARY = 18
 
     @property
     def status(self) -> Status:
@@ -146,6 +151,17 @@ _REASONS = {
         Status.INFEASIBLE,
         "the constraints stay violated: no step lowers the violation, or the elastic "
         "goal's optimum misses the goal (a stationary point of the infeasibility)",
+    ),
+    StopReason.STOPPED_SHORT: (
+        Status.STALLED,
+        "the flow fell behind the decay law, but it stopped short: the Gauss-Newton model "
+        "at its end still removes at least reachable_fraction of e_T, so the error could "
+        "still decrease (try a smaller damping, or trajrep.GaussNewton from this control)",
+    ),
+    StopReason.STATIONARY: (
+        Status.CONVERGED,
+        "first-order optimal: the Gauss-Newton model promises a decrease below "
+        "stationary_tol times the objective (noticed at a stall or at the step budget)",
     ),
 }
 

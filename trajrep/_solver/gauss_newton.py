@@ -18,6 +18,11 @@ the grid). ``mu`` is adapted by the gain ratio of the actual to the
 predicted decrease (Nielsen's rule), with accept/reject; ``mu = 0``
 throughout gives the plain Gauss-Newton step, quadratically convergent on
 zero-residual (reproduction) problems.
+
+A stop by a rule that notices no optimum (the damping's limit, the step budget)
+is tested for one (:func:`optimality_at_stop`): a point where the objective is
+at round-off level or the Gauss-Newton model promises almost nothing more is
+reported converged, whatever rule noticed it.
 """
 
 from __future__ import annotations
@@ -55,6 +60,20 @@ from ._lq_model import (
 )
 
 
+def optimality_at_stop(f: Array, f0: Array, pred: Array, stationary_tol, reason: Array) -> Array:
+    """The reason to report for a stall or budget stop at a point with objective ``f``
+    (``f0`` at the start) whose Gauss-Newton model promises the decrease ``pred``:
+    ``TARGET`` when ``f <= eps f0`` (a residual of ``sqrt(eps)`` of the initial one, eps
+    the dtype's: round-off, where no step can lower it), ``STATIONARY`` when ``pred <=
+    stationary_tol f`` (first-order optimal, at a nonzero residual), else ``reason``."""
+    eps = jnp.finfo(f.dtype).eps
+    return jnp.select(
+        [f <= eps * f0, jnp.isfinite(pred) & (pred <= stationary_tol * f)],
+        [StopReason.TARGET, StopReason.STATIONARY],
+        default=reason,
+    ).astype(jnp.int32)
+
+
 def check_scalar_task(solver, problem: Problem) -> None:
     """The solver minimises K1's sum of squares: the task map must be scalar."""
     if not problem.task.is_sum_of_squares:
@@ -71,6 +90,7 @@ class _GaussNewtonState(eqx.Module):
     factor: Array  # its growth factor after a rejection
     scale: Array  # curvature scale of the model along the L2 gradient at p0
     gnorm0: Array  # dual L2 norm of the gradient at p0
+    iteration: Int[Array, ""]  # iterations done (accepted plus rejected)
     reason: Int[Array, ""]  # RUNNING until a stop rule fires
 
 
@@ -94,6 +114,10 @@ class GaussNewton(AbstractIterativeSolver[_GaussNewtonState]):
         xtol: converged when an accepted step is shorter than
             ``xtol (||p||_M + xtol)`` in the L2 norm.
         target_atol: converged when the objective falls below it.
+        stationary_tol: a stop by ``max_damping`` or by the budget is converged after all
+            when the Gauss-Newton model (with the ``riccati_floor`` damping) promises less
+            than ``stationary_tol`` times the objective (``STATIONARY``), or the objective is
+            below ``eps`` times its initial value (``TARGET``; ``eps`` of the dtype).
         max_steps: iteration budget (accepted plus rejected; the history length - 1).
         cg_rtol, cg_rtol_min: the inner CG solve stops at the relative
             residual ``clip((||g|| / ||g_0||)^2, cg_rtol_min, cg_rtol)`` (an
@@ -120,6 +144,7 @@ class GaussNewton(AbstractIterativeSolver[_GaussNewtonState]):
     ftol: float = 1e-13
     xtol: float = 1e-12
     target_atol: float = 0.0
+    stationary_tol: float = 1e-10
     max_steps: int = eqx.field(static=True, default=100)
     cg_rtol: float = 1e-2
     cg_rtol_min: float = 1e-12
@@ -132,7 +157,7 @@ class GaussNewton(AbstractIterativeSolver[_GaussNewtonState]):
 
     def __check_init__(self):
         check_nonnegative("damping", self.damping)
-        for name in ("gtol", "ftol", "xtol", "target_atol", "riccati_floor"):
+        for name in ("gtol", "ftol", "xtol", "target_atol", "stationary_tol", "riccati_floor"):
             check_nonnegative(name, getattr(self, name))
         check_int("max_steps", self.max_steps)
         check_fraction("cg_rtol", self.cg_rtol)
@@ -181,6 +206,30 @@ class GaussNewton(AbstractIterativeSolver[_GaussNewtonState]):
         """``1/2 ||R(p)||^2 + penalty(p)``: the K1 error ``e_T`` with its penalty, a scalar."""
         R = residuals(problem, p, self.integrator)
         return 0.5 * vdot(R, R) + problem.task.penalty(p, problem.control, problem.grid)
+
+    def model_decrease(self, problem: Problem, p: Array, damping: Array | float) -> tuple:
+        """``(objective, predicted decrease)`` at ``p``: what the Gauss-Newton model promises
+        for its step damped by ``damping``, relative to the model's curvature along the L2
+        gradient at ``p`` (as ``damping`` is relative at ``p0``). Near an optimum with a
+        nonzero residual the decrease is a vanishing fraction of the objective; while the
+        linearised problem still reaches a much lower error it is most of it."""
+        mass = problem.control.mass_diagonal(problem.grid)[:, None]
+        if self.uses_riccati(problem):
+            model = riccati_model(problem, self.integrator, p)
+            a = model.grad / mass
+            curvature = model_curvature(model, a)
+        else:
+            _, jvp, vjp, g, hess_pen = self._pieces(problem, p)
+            a = g / mass
+            Ja = jvp(a)
+            curvature = vdot(Ja, Ja) + vdot(a, hess_pen(a))
+        scale = curvature / vdot(a, mass * a)
+        mu = damping * jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
+        if self.uses_riccati(problem):
+            _, pred = self.riccati_step(problem, model, mu)
+        else:
+            _, pred, _ = self._cg_step(problem, jvp, vjp, g, hess_pen, mu, self.cg_rtol_min)
+        return self.objective(problem, p), pred
 
     def _pieces(self, problem, p):
         """Residual, its linearisation and transpose, the gradient and the penalty Hessian."""
@@ -241,6 +290,7 @@ class GaussNewton(AbstractIterativeSolver[_GaussNewtonState]):
             factor=jnp.asarray(2.0, dtype),
             scale=scale,
             gnorm0=jnp.sqrt(vdot(g0, a0)),
+            iteration=jnp.asarray(0, jnp.int32),
             reason=jnp.asarray(RUNNING, jnp.int32),
         )
         # f0, the linearisation, the gradient and the scale's jvp.
@@ -298,8 +348,21 @@ class GaussNewton(AbstractIterativeSolver[_GaussNewtonState]):
             ],
             default=RUNNING,
         ).astype(jnp.int32)
+        # A stall, or the budget's last iteration: is p_next an optimum after all?
+        iteration = state.iteration + 1
+        ending = (reason == StopReason.DAMPING) | (
+            (reason == RUNNING) & (iteration >= self.max_steps)
+        )
+
+        def optimal():
+            floor = self.riccati_floor * jnp.sqrt(f_next / state.f0)
+            _, pred_next = self.model_decrease(problem, p_next, floor)
+            return optimality_at_stop(f_next, state.f0, pred_next, self.stationary_tol, reason)
+
+        reason = jax.lax.cond(ending, optimal, lambda: reason)
+        evaluations = evaluations + jnp.where(ending, 3, 0)
         state = _GaussNewtonState(
-            f_next, state.f0, mu_next, factor_next, scale, state.gnorm0, reason
+            f_next, state.f0, mu_next, factor_next, scale, state.gnorm0, iteration, reason
         )
         return p_next, state, Report(f_next, good, evaluations)
 

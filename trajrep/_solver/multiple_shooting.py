@@ -27,6 +27,9 @@ though the undamped iteration converges. Rejected steps raise the
 Levenberg-Marquardt damping instead of backtracking. At convergence the
 defects vanish and the control is that of the single-shooting problem; its
 solution is reported from a rollout (by the driver, :func:`~trajrep._solver._iterate.iterate`).
+A stall or the budget's end is tested there as Gauss-Newton's is
+(:func:`~trajrep._solver.gauss_newton.optimality_at_stop`): at an optimum of the
+single-shooting problem the solve is converged, whatever rule noticed it.
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ from ._lq_model import (
     residual_weights,
     riccati_model,
 )
-from .gauss_newton import check_scalar_task
+from .gauss_newton import GaussNewton, check_scalar_task, optimality_at_stop
 
 
 def check_shooting_problem(solver, problem: Problem) -> None:
@@ -87,6 +90,7 @@ class _ShootingState(eqx.Module):
     lam: Array  # multipliers of the defects (N, n)
     d: Array  # defects at (S, U)
     f: Array  # objective at (S, U)
+    f0: Array  # ... at the start
     newton: Bool[Array, ""]  # take exact-Hessian (SQP) steps
     last: Array  # length of the last accepted step
     mu: Array  # LM parameter (absolute)
@@ -114,7 +118,12 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
         ctol: tolerance on the largest defect, relative to ``1 + max |s|``.
         max_steps: iteration budget (accepted plus rejected).
         accept: minimal gain ratio for accepting a step.
-        max_damping: ends as stalled when the relative damping exceeds it.
+        max_damping: ends as stalled when the relative damping exceeds it (unless the
+            rollout of the control is optimal: see ``stationary_tol``).
+        stationary_tol: a stop by ``max_damping`` or by the budget is converged after all
+            when, at the rollout of the control, the single-shooting Gauss-Newton model
+            promises less than ``stationary_tol`` times the objective (``STATIONARY``), or
+            the objective is below ``eps`` times its initial value (``TARGET``).
         filter_margin: the filter's margins ``gamma`` on ``theta`` and the
             objective, and the Armijo fraction.
         integrator: the RK4 integrator whose step defines the defects.
@@ -137,6 +146,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
     max_steps: int = eqx.field(static=True, default=100)
     accept: float = 1e-4
     max_damping: float = 1e12
+    stationary_tol: float = 1e-10
     filter_margin: float = 1e-5
     hessian: Literal["gauss-newton", "exact", "auto"] = eqx.field(static=True, default="auto")
     prefer_feasible: bool = eqx.field(static=True, default=True)
@@ -144,7 +154,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
 
     def __check_init__(self):
         check_nonnegative("damping", self.damping)
-        for name in ("ftol", "xtol"):
+        for name in ("ftol", "xtol", "stationary_tol"):
             check_nonnegative(name, getattr(self, name))
         check_positive("ctol", self.ctol)
         check_int("max_steps", self.max_steps)
@@ -200,6 +210,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
             lam=jnp.zeros_like(S0[1:]),
             d=jnp.zeros_like(S0[1:]),
             f=f0,
+            f0=f0,
             newton=jnp.asarray(False),  # exact (Newton) steps: from the second on
             last=jnp.asarray(jnp.inf, dtype),
             mu=jnp.asarray(self.damping, dtype) * scale,
@@ -299,6 +310,16 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
             [StopReason.DECREASE, StopReason.STEP, StopReason.NONFINITE, StopReason.DAMPING],
             default=RUNNING,
         ).astype(jnp.int32)
+        # A stall, or the budget's last iteration: is the control an optimum after all?
+        ending = (reason == StopReason.DAMPING) | ((reason == RUNNING) & (k + 1 >= self.max_steps))
+
+        def optimal():
+            single = GaussNewton(integrator=self.integrator)
+            floor = single.riccati_floor * jnp.sqrt(f_next / state.f0)
+            f_ss, pred = single.model_decrease(problem, U_next, floor)
+            return optimality_at_stop(f_ss, state.f0, pred, self.stationary_tol, reason)
+
+        reason = jax.lax.cond(ending, optimal, lambda: reason)
         # "auto": Gauss-Newton while it contracts fast, Newton once it slows down.
         newton_next = jnp.asarray(self.hessian == "exact")
         if self.hessian == "auto":
@@ -308,6 +329,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
             lam=jnp.where(good, lam_new, lam),
             d=d_next,
             f=f_next,
+            f0=state.f0,
             newton=newton_next,
             last=jnp.where(good, step, state.last),
             mu=mu_next,
@@ -318,7 +340,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
             iteration=k + 1,
             reason=reason,
         )
-        return U_next, state, Report(f_next, good, 2)
+        return U_next, state, Report(f_next, good, 2 + jnp.where(ending, 3, 0))
 
     def terminate(self, problem, p, state):
         return state.reason != RUNNING, state.reason

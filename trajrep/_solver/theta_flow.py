@@ -31,7 +31,10 @@ Stops, each with its own status and reason (:class:`~trajrep.StopReason`):
 ``SATURATED`` when the error no longer follows the decay law (11): the damped
 flow's rate ``rho < saturation`` (``RATE``), the last step's realised rate below
 ``saturation`` times the law's (``STEP_RATE``), or a lag behind the law of more
-than ``law_tolerance`` in log units (``LAW``); ``UNRESOLVED`` when the discrete
+than ``law_tolerance`` in log units (``LAW``) -- unless the Gauss-Newton model at the end
+still removes ``reachable_fraction`` of the error (a lower error is reachable to first
+order: the flow slowed down on the way there, it is not at a plateau), which is
+``STALLED`` (``STOPPED_SHORT``); ``UNRESOLVED`` when the discrete
 error and a finer re-integration of the same control part by more than
 ``grid_tolerance`` (``GRID``: lower discrete errors would come from a control
 that exploits the grid; checked every ``grid_check_every`` accepted steps);
@@ -69,9 +72,17 @@ from .._jacobian import Linearisation, linearise, pseudo_inverse
 from .._problem import Problem
 from .._solution import Solution, StopReason, build_solution
 from ._base import AbstractSolver
+from .gauss_newton import GaussNewton
 from .rosenbrock import FlowModel, RosenbrockW, fraction_realised, output_error_norm
 
 _SOLVER = "a diffrax solver (e.g. trajrep.RosenbrockW() or diffrax.Tsit5())"
+
+_MODEL_DAMPING = 1e-8
+"""The damping of the Gauss-Newton step that tests a saturation stop, relative to the model's
+curvature along the gradient: enough to keep the step finite where a sample barely moves the
+output, small against every direction the target needs."""
+
+_SATURATION_RULES = (StopReason.RATE, StopReason.LAW, StopReason.STEP_RATE)
 
 
 def _stages(solver) -> int:
@@ -112,12 +123,12 @@ class _Integration(eqx.Module):
 _STAT_KEYS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
 
 
-def _flow_solution(problem, p, lin, lin0, sol, theta_end, reason, stages) -> Solution:
+def _flow_solution(problem, p, lin, lin0, sol, theta_end, reason, stages, extra) -> Solution:
     """The :class:`Solution` of a θ integration ``sol`` (its history first, its end last)
     ending at ``p``, with ``lin`` / ``lin0`` the final and initial linearisations.
 
     Evaluations count rollout + adjoint: ``stages`` per attempted step, plus the initial
-    and final linearisations.
+    and final linearisations and ``extra`` (the test of a saturation stop).
     """
     theta_hist, _ = sol.ts
     error_hist, _ = sol.ys
@@ -134,7 +145,7 @@ def _flow_solution(problem, p, lin, lin0, sol, theta_end, reason, stages) -> Sol
         reason=reason,
         num_steps=stats["num_accepted_steps"],
         num_rejected=stats["num_rejected_steps"],
-        num_evaluations=stages * stats["num_steps"] + 2,
+        num_evaluations=stages * stats["num_steps"] + 2 + extra,
         progress_label="theta",
     )
 
@@ -169,6 +180,12 @@ class ThetaFlow(AbstractSolver):
             relative to the initial ratio ``kappa_0`` of ``mean eig Gamma`` to ``e_T``.
         saturation: the ``rho`` (and, for a linearly implicit step, the last step's
             realised fraction of the law's rate) below which the solve ends as saturated.
+        reachable_fraction: a saturation stop (``rate``, ``step_rate``, ``law``) is tested:
+            when the Gauss-Newton step at the final control is predicted to remove at least
+            this fraction of ``sum(e_T)``, the target is reachable to first order and the
+            flow only slowed down on its way (stiffness, too much damping): the solve ends
+            ``STALLED`` (``STOPPED_SHORT``), not saturated. At a plateau of a non-admissible
+            task the model removes a small part of the error. ``None``: no test.
         law_tolerance: the solve also ends as saturated when
             ``log(e_T / (e_T(0) exp(-γθ))) > law_tolerance``: the error no longer
             follows the decay law (11) (not used by a linearly implicit step with a
@@ -200,6 +217,7 @@ class ThetaFlow(AbstractSolver):
     dtheta_min: float | str | None = "auto"
     damping: float | Array = 1e-6
     saturation: float = 0.5
+    reachable_fraction: float | None = 0.9
     law_tolerance: float = 0.5
     target_rtol: float = 1e-10
     target_atol: float | None = None
@@ -221,6 +239,8 @@ class ThetaFlow(AbstractSolver):
             check_positive("dtheta_min", self.dtheta_min, optional="no stiffness stop")
         check_nonnegative("damping", self.damping)
         check_fraction("saturation", self.saturation)
+        if self.reachable_fraction is not None:
+            check_fraction("reachable_fraction", self.reachable_fraction)
         check_positive("law_tolerance", self.law_tolerance)
         check_fraction("target_rtol", self.target_rtol)
         if self.target_atol is not None:
@@ -307,6 +327,23 @@ class ThetaFlow(AbstractSolver):
         e = lin.errors
         fall = lin.gram @ jnp.linalg.solve(lin.gram + eps2 * jnp.eye(s, dtype=e.dtype), e)
         return fraction_realised(fall, e)
+
+    def stopped_short(self, problem: Problem, p: Array, reason: Array) -> tuple[Array, Array]:
+        """``(reason, evaluations)``: a saturation stop at ``p`` becomes ``STOPPED_SHORT`` when
+        the Gauss-Newton model there removes at least ``reachable_fraction`` of the error."""
+        saturated = jnp.isin(reason, jnp.asarray(_SATURATION_RULES, jnp.int32))
+        if self.reachable_fraction is None or not self.stop_rules:
+            return reason, jnp.zeros((), jnp.int32)
+        model = GaussNewton(integrator=self.integrator)
+
+        def test():
+            f, pred = model.model_decrease(problem, p, _MODEL_DAMPING)
+            short = pred >= self.reachable_fraction * f
+            return jnp.where(short, StopReason.STOPPED_SHORT, reason).astype(jnp.int32)
+
+        reason = jax.lax.cond(saturated, test, lambda: reason)
+        # The model: a linearisation and a Gauss-Newton step (a Riccati solve or CG).
+        return reason, jnp.where(saturated, 2, 0).astype(jnp.int32)
 
     def run(self, problem: Problem, p0: Array) -> Solution:
         if self.linearly_implicit:
@@ -411,8 +448,9 @@ class ThetaFlow(AbstractSolver):
             ],
             default=StopReason.INTEGRATOR,
         ).astype(jnp.int32)
+        reason, extra = self.stopped_short(problem, p, reason)
         return _flow_solution(
-            problem, p, lin, lin0, sol, theta_end[0], reason, _stages(self.theta_solver)
+            problem, p, lin, lin0, sol, theta_end[0], reason, _stages(self.theta_solver), extra
         )
 
     def _run_linearly_implicit(self, problem: Problem, p0: Array) -> Solution:
@@ -567,4 +605,5 @@ class ThetaFlow(AbstractSolver):
             ],
             default=StopReason.INTEGRATOR,
         ).astype(jnp.int32)
-        return _flow_solution(problem, p, lin, lin0, sol, theta_end, reason, solver.stages)
+        reason, extra = self.stopped_short(problem, p, reason)
+        return _flow_solution(problem, p, lin, lin0, sol, theta_end, reason, solver.stages, extra)
