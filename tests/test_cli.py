@@ -305,12 +305,12 @@ def test_exit_status_scheme():
 
 
 def test_a_result_that_fails_its_certificate_is_flagged_and_exits_4(capsys):
-    # L-BFGS on Simulation 2 at N = 20 converges on the RK4 grid to an error that the
-    # accurate re-integration does not confirm.
-    proc = trajrep_main(capsys, "solve", "2", "--method", "lbfgs", "--samples", "20", "--quiet")
+    # The θ-flow on Simulation 1 at N = 20 ends where the grid stops resolving the control,
+    # at an error that the accurate re-integration misses by 0.5 % (the tolerance: 0.1 %).
+    proc = trajrep_main(capsys, "solve", "1", "--samples", "20", "--quiet")
     header, _, row, *notes = proc.stdout.splitlines()
     cells = dict(zip(re.split(r"\s{2,}", header), re.split(r"\s{2,}", row), strict=True))
-    assert cells["status"] == "converged" and cells["stop"] == "gradient"
+    assert cells["status"] == "unresolved" and cells["stop"] == "grid"
     assert cells["certified"] == "FAIL"
     assert proc.returncode == 4, proc.stderr
     assert any("certificate FAILED" in note for note in notes)

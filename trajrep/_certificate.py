@@ -59,8 +59,8 @@ class Certificate(eqx.Module):
                 return (
                     f"Certificate({verdict}: e_T {float(jnp.sum(self.error_solver)):.6g} on the "
                     f"grid, {float(jnp.sum(self.error_certified)):.6g} re-integrated, gap "
-                    f"{float(self.gap):.2g}, relative {float(self.relative_gap):.2g} (tolerance "
-                    f"{float(self.gap_atol):.2g} + {float(self.gap_rtol):.2g} e_T))"
+                    f"{float(self.gap):.2g}, relative gap {float(self.relative_gap):.2g} "
+                    f"(tolerance {float(self.gap_atol):.2g} + {float(self.gap_rtol):.2g} e_T))"
                 )
         except Exception:  # traced or abstract: equinox's field view
             pass
