@@ -6,6 +6,7 @@ that stops on it has stopped short, and an iterative method that stalls at its z
 has converged.
 """
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -95,6 +96,15 @@ def test_plateau_of_a_non_admissible_task_stays_saturated():
     sol = trajrep.solve(sim.problem, sim.solver(grid_tolerance=None))
     assert sol.status == trajrep.Status.SATURATED, sol.message
     assert sol.reason_name in ("rate", "step_rate", "law")
+
+
+def test_flow_with_a_reverse_mode_only_integrator_still_solves():
+    # diffrax's rollout has no forward mode, which the Gauss-Newton model needs: no test.
+    sim = trajrep.paper.simulation(1, 20)
+    explicit = sim.solver(theta_solver=diffrax.Tsit5(), integrator=trajrep.DiffraxIntegrator())
+    sol = trajrep.solve(sim.problem, explicit)
+    assert sol.reason == trajrep.StopReason.STEP_FLOOR, sol.message
+    assert float(sol.error_final[0]) < 0.05 * float(sol.error_initial[0])
 
 
 def test_reachable_fraction_is_checked():

@@ -185,7 +185,9 @@ class ThetaFlow(AbstractSolver):
             this fraction of ``sum(e_T)``, the target is reachable to first order and the
             flow only slowed down on its way (stiffness, too much damping): the solve ends
             ``STALLED`` (``STOPPED_SHORT``), not saturated. At a plateau of a non-admissible
-            task the model removes a small part of the error. ``None``: no test.
+            task the model removes a small part of the error. ``None``: no test. (The model's
+            products come from forward-mode autodiff of the rollout: the test needs
+            :class:`~trajrep.RK4`; with another integrator a saturation stop is not tested.)
         law_tolerance: the solve also ends as saturated when
             ``log(e_T / (e_T(0) exp(-γθ))) > law_tolerance``: the error no longer
             follows the decay law (11) (not used by a linearly implicit step with a
@@ -333,6 +335,8 @@ class ThetaFlow(AbstractSolver):
         the Gauss-Newton model there removes at least ``reachable_fraction`` of the error."""
         saturated = jnp.isin(reason, jnp.asarray(_SATURATION_RULES, jnp.int32))
         if self.reachable_fraction is None or not self.stop_rules:
+            return reason, jnp.zeros((), jnp.int32)
+        if not isinstance(self.integrator, RK4):  # e.g. diffrax's rollout: reverse mode only
             return reason, jnp.zeros((), jnp.int32)
         model = GaussNewton(integrator=self.integrator)
 
