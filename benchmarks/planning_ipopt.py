@@ -107,6 +107,10 @@ def casadi_field(ca, problem: PlanningProblem):
             along = u[0] * ca.cos(q[3])
             return ca.vertcat(along * ca.cos(q[2]), along * ca.sin(q[2]), turn, u[1] - turn)
 
+    elif problem.dynamics.startswith("suite:"):
+        from .planning_suite import SYSTEMS, _casadi_field
+
+        field = _casadi_field(ca, SYSTEMS[problem.dynamics[6:]], problem.parameters)
     else:
         raise ValueError(f"no CasADi vector field for dynamics {problem.dynamics!r}")
     return field

@@ -162,6 +162,15 @@ def test_interior_point_direction_equals_a_dense_newton_step(hard):
         i += lam.size
         return S_, U_, sig_, z_, lam_, x[i:]
 
+    # With majorise, the elastic goal's model curvature is at least the l1 majoriser's
+    # rho / |h| (the direction's documented modification of Newton's method): a quadratic
+    # with zero gradient at the point adds exactly that to the reference's Jacobian.
+    h0 = solver.goal_residual(problem, S)
+    curv_h = elastic_goal(h0, mu, solver.goal_penalty)[2]
+    major = solver.goal_penalty / jnp.maximum(jnp.abs(h0), solver.goal_switch)
+    extra = jnp.maximum(curv_h, major) - curv_h
+    assert float(jnp.max(extra)) > 0.0  # the modification is exercised
+
     def residual(x):
         S_, U_, sig_, z_, lam_, nu_ = unpack(x)
         h = solver.goal_residual(problem, S_)
@@ -174,6 +183,7 @@ def test_interior_point_direction_equals_a_dense_newton_step(hard):
             h2 = solver.goal_residual(problem, S2)
             if hard:
                 return value + jnp.vdot(nu_, h2)
+            value = value + 0.5 * jnp.sum(extra * (h2 - h0) ** 2)
             return value + jnp.sum(elastic_goal(h2, mu, solver.goal_penalty)[0])
 
         gS, gU = jax.grad(lagrangian, argnums=(0, 1))(S_, U_)
@@ -195,7 +205,9 @@ def test_interior_point_direction_equals_a_dense_newton_step(hard):
     dx = np.linalg.solve(J, -np.asarray(jax.jit(residual)(x0)))
     dS_ref, dU_ref, sig_ref, z_ref, lam_ref, nu_ref = unpack(x0 + dx)
     direction = eqx.filter_jit(solver.direction)
-    d = direction(problem, S, U, sigma, z, lam, nu, mu, 0.0, exact=True, hard=hard)
+    d = direction(
+        problem, S, U, sigma, z, lam, nu, mu, 0.0, exact=True, hard=hard, majorise=not hard
+    )
     assert bool(d.exact)
     np.testing.assert_allclose(d.dS, dS_ref - S, atol=1e-9)
     np.testing.assert_allclose(d.dU, dU_ref - U, atol=1e-9)

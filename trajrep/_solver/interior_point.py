@@ -36,6 +36,11 @@ it grows past ``max_damping`` with the constraints still violated, or the elasti
 goal's problem is solved at the smallest barrier with the goal missed, the solve
 ends :attr:`~trajrep.Status.INFEASIBLE`. The control is then reported from a
 rollout, as for every iterative method.
+
+Scaling, as IPOPT's gradient-based scaling: each inequality row is multiplied, once at the
+start, by ``min(1, 100 / |grad c_k|_inf)``, so that rows in other units (an obstacle's
+``r^2 - |p - c|^2`` at a kilometre's scale) weigh alike in the KKT tests and the filter; the
+barrier problem's solution does not change (``log(w sigma) = log w + log sigma``).
 """
 
 from __future__ import annotations
@@ -125,9 +130,12 @@ class _IPState(eqx.Module):
     scale: Array  # curvature scale of the damping
     filter_theta: Array  # filter entries; +inf entries are inert
     filter_phi: Array
+    filter_count: Int[Array, ""]  # entries added since the last reset
     error: Array  # the KKT error E_0 at the current point
     infeasibility: Array  # theta at the current point
     hard: Bool[Array, ""]  # the goal is an equality (else elastic)
+    majorise: Bool[Array, ""]  # the elastic goal's model curvature is the majoriser's
+    row_scale: Array  # the inequality rows' scale factors (N + 1, nc), fixed at the start
     switch_at: Array  # the goal residual below which the elastic goal becomes hard
     penalty_H: Array  # the quadratic control penalty's Hessian blocks (constant)
     penalty_O: Array
@@ -163,6 +171,12 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             search fails.
         max_damping: ends (stalled, or infeasible when the constraints are still
             violated) when the relative damping exceeds it.
+        short_step: while the goal is elastic, a step that the boundary rule cuts below
+            this fraction makes the next direction's model of the goal term the ``l1``
+            majoriser (curvature ``goal_penalty / |h|``), so that it heads for the
+            linearised goal as the equality's Newton step does, instead of an LP's step
+            that the boundary rule cuts again; a longer step goes back to the penalty's own
+            curvature.
         max_backtracks: line-search halvings before the step counts as rejected.
         filter_margin: the filter's margins ``gamma`` and Armijo's fraction.
         goal: how the goal ``h(s_N) = 0`` enters. ``"elastic"`` (default): as the
@@ -185,10 +199,15 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             already this close begins with the equality; when no step passes with the
             equality, the goal is elastic again until 100 times closer.
         integrator: the RK4 integrator whose step defines the defects.
+        verbose: print one line per iteration, in the columns of IPOPT's log (the
+            objective, the primal and dual infeasibility, the complementarity, ``mu``, the
+            step, the damping, the step sizes, the backtracks; see ``_log_iteration``), as
+            the solve runs (a host callback: a verbose solve is not kept by a persistent
+            compilation cache).
     """
 
     tol: float = 1e-9
-    max_steps: int = eqx.field(static=True, default=200)
+    max_steps: int = eqx.field(static=True, default=1000)
     barrier_init: float = 0.1
     barrier_decrease: float = 0.2
     boundary_fraction: float = 0.995
@@ -196,12 +215,14 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     hessian: Literal["exact", "gauss-newton"] = eqx.field(static=True, default="exact")
     damping: float = 1e-8
     max_damping: float = 1e10
+    short_step: float = 1e-2
     max_backtracks: int = eqx.field(static=True, default=12)
     filter_margin: float = 1e-5
     goal: Literal["elastic", "equality"] = eqx.field(static=True, default="elastic")
     goal_penalty: float = 1e3
     goal_switch: float = 0.1
     integrator: RK4 = RK4()
+    verbose: bool = eqx.field(static=True, default=False)
 
     supports_constraints: ClassVar[bool] = True
 
@@ -246,32 +267,38 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         a = problem.control.stage_controls(U, problem.grid)
         return jax.vmap(step)(S[:-1], a) - S[1:]
 
-    def inequalities(self, problem: Problem, S: Array, U: Array) -> Array:
-        """``c_k(s_k, u_k)``, ``(N + 1, nc)`` (``<= 0`` feasible)."""
-        return self._constraints(problem).values(S, U, problem.grid.ts)
+    def inequalities(self, problem: Problem, S: Array, U: Array, row_scale=None) -> Array:
+        """``c_k(s_k, u_k)``, ``(N + 1, nc)`` (``<= 0`` feasible), each row times its
+        ``row_scale`` if given."""
+        c = self._constraints(problem).values(S, U, problem.grid.ts)
+        return c if row_scale is None else c * row_scale
 
     def goal_residual(self, problem: Problem, S: Array) -> Array:
         return self._constraints(problem).terminal(S[-1])
 
-    def lagrangian(self, problem, S, U, lam, nu, z) -> Array:
-        """``L = f + lam . d + nu . h + z . c``."""
+    def lagrangian(self, problem, S, U, lam, nu, z, row_scale=None) -> Array:
+        """``L = f + lam . d + nu . h + z . c`` (``c`` scaled by ``row_scale``)."""
         return (
             self.objective(problem, S, U)
             + vdot(lam, self.defects(problem, S, U))
             + vdot(nu, self.goal_residual(problem, S))
-            + vdot(z, self.inequalities(problem, S, U))
+            + vdot(z, self.inequalities(problem, S, U, row_scale))
         )
 
-    def kkt(self, problem, S, U, sigma, z, lam, nu, barrier=0.0, goal=True) -> KKT:
+    def kkt(
+        self, problem, S, U, sigma, z, lam, nu, barrier=0.0, goal=True, row_scale=None
+    ) -> KKT:
         """The KKT residuals of the barrier problem with parameter ``barrier`` (0: the
         original problem's); ``goal=False`` leaves the goal residual out of the
         feasibility (the elastic goal's own problem)."""
-        gS, gU = jax.grad(self.lagrangian, argnums=(1, 2))(problem, S, U, lam, nu, z)
+        gS, gU = jax.grad(self.lagrangian, argnums=(1, 2))(
+            problem, S, U, lam, nu, z, row_scale
+        )
         stat = jnp.maximum(jnp.max(jnp.abs(gS[1:])), jnp.max(jnp.abs(gU)))
         feas = jnp.max(jnp.abs(self.defects(problem, S, U)))
         goal_miss = _max_abs(self.goal_residual(problem, S))
         feas = jnp.maximum(feas, jnp.where(goal, goal_miss, 0.0))
-        feas = jnp.maximum(feas, _max_abs(self.inequalities(problem, S, U) + sigma))
+        feas = jnp.maximum(feas, _max_abs(self.inequalities(problem, S, U, row_scale) + sigma))
         live = (
             jnp.ones(sigma.shape, bool)
             .at[0]
@@ -296,6 +323,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     def direction(
         self, problem: Problem, S: Array, U: Array, sigma, z, lam, nu, barrier, damping,
         exact: bool | Array = True, hard: bool | Array = True, penalty_hessian=None,
+        majorise: bool | Array = False, row_scale=None,
     ) -> Direction:  # fmt: skip
         """The primal-dual Newton direction at ``(S, U, sigma, z, lam, nu)`` for the barrier
         parameter ``barrier``, with the LM ``damping`` on the controls, by one Riccati solve.
@@ -316,6 +344,8 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         d = self.defects(problem, S, U)
         c = cons.values(S, U, grid.ts)
         Cq, Cu = jax.vmap(jax.jacfwd(cons.node_values, argnums=(0, 1)))(S, U, grid.ts)
+        w = jnp.ones_like(c) if row_scale is None else row_scale
+        c, Cq, Cu = c * w, Cq * w[..., None], Cu * w[..., None]
         mask = jnp.asarray(cons.node_mask(c.shape[1]), dtype)
         Cq = Cq.at[0].multiply(mask[:, None])
         Cu = Cu.at[0].multiply(mask[:, None])
@@ -351,7 +381,14 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
                 def elastic():
                     # A smooth terminal cost of the last shooting state.
                     _, nu_h, curv_h = elastic_goal(h, barrier, self.goal_penalty)
-                    curv_e = curv.at[-1, :n, :n].add(E.T @ (curv_h[:, None] * E))
+                    # With ``majorise``, the model's curvature of the goal term is at least
+                    # the majoriser's rho / |h| (|h| <= h^2 / (2 |h_0|) + |h_0| / 2): far
+                    # from the goal the penalty's own, mu / h^2, is nearly none, and the step
+                    # is an LP's, as long as the boundary rule allows; with it, the step
+                    # heads for the linearised goal, as the equality's does.
+                    major = self.goal_penalty / jnp.maximum(jnp.abs(h), self.goal_switch)
+                    model = jnp.where(majorise, jnp.maximum(curv_h, major), curv_h)
+                    curv_e = curv.at[-1, :n, :n].add(E.T @ (model[:, None] * E))
                     dS, dU, lam_new, _ = riccati(gq.at[-1].add(E.T @ nu_h), curv_e, None)
                     return dS, dU, lam_new, nu_h + curv_h * (E @ dS[-1])
 
@@ -368,7 +405,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
                 curv = base_curv + lagrangian_curvature(problem, self.integrator, S, U, lam, R)
                 Hc = jax.vmap(
                     jax.hessian(lambda q, u, t, zk: vdot(zk, cons.node_values(q, u, t)), (0, 1))
-                )(S, U, grid.ts, z.at[0].multiply(mask))
+                )(S, U, grid.ts, (z * w).at[0].multiply(mask))
                 Hqq, Hqu = Hc[0]
                 _, Huu = Hc[1]
                 block = jnp.concatenate(
@@ -404,8 +441,21 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         cons = self._constraints(problem)
         S0 = self.integrator.rollout(problem, p0)
         f0 = self.objective(problem, S0, p0)
-        c0 = cons.values(S0, p0, problem.grid.ts)
-        mask = jnp.asarray(cons.node_mask(c0.shape[1]))
+        # IPOPT's gradient-based scaling: each inequality row (per node) times
+        # min(1, 100 / |grad c|_inf) at the start, so that rows in other units (an obstacle's
+        # r^2 - |p - c|^2 at a kilometre's scale) enter the KKT tests and the filter alike.
+        # The barrier problem's solution is the same (log(w sigma) = log w + log sigma).
+        Cq0, Cu0 = jax.vmap(jax.jacfwd(cons.node_values, argnums=(0, 1)))(
+            S0, p0, problem.grid.ts
+        )
+        gmax = jnp.maximum(
+            jnp.max(jnp.abs(Cq0), axis=-1, initial=0.0), jnp.max(jnp.abs(Cu0), axis=-1, initial=0.0)
+        )
+        row_scale = jnp.where(gmax > 100.0, 100.0 / jnp.where(gmax > 100.0, gmax, 1.0), 1.0)
+        mask = jnp.asarray(cons.node_mask(row_scale.shape[1]))
+        # Node 0's state rows do not exist (q0 is given): their value -1, slack 1, stay so.
+        row_scale = row_scale.at[0].set(jnp.where(mask, row_scale[0], 1.0))
+        c0 = cons.values(S0, p0, problem.grid.ts) * row_scale
         sigma0 = self._slacks(c0, mask)
         mu0 = jnp.asarray(self.barrier_init, dtype)
         z0 = mu0 / sigma0
@@ -420,9 +470,11 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         h0 = self.goal_residual(problem, S0)
         hard0 = jnp.asarray(self.goal == "equality") | (_max_abs(h0) <= self.goal_switch)
         theta0 = self._infeasibility(self.defects(problem, S0, p0), h0, c0 + sigma0, hard0)
-        size = self.max_steps + 1
+        size = _FILTER_SIZE
         theta_max = 1e4 * jnp.maximum(1.0, theta0)
-        error0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0).error()
+        error0 = self.kkt(
+            problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale
+        ).error()
         state = _IPState(
             S=S0,
             sigma=sigma0,
@@ -435,15 +487,22 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             scale=scale,
             filter_theta=jnp.full((size,), jnp.inf, dtype).at[0].set(theta_max),
             filter_phi=jnp.full((size,), jnp.inf, dtype).at[0].set(-jnp.inf),
+            filter_count=jnp.asarray(0, jnp.int32),
             error=error0,
             infeasibility=theta0,
             hard=hard0,
+            majorise=jnp.asarray(False),
+            row_scale=row_scale,
             switch_at=jnp.asarray(self.goal_switch, dtype),
             penalty_H=H,
             penalty_O=O,
             iteration=jnp.asarray(0, jnp.int32),
             reason=jnp.asarray(RUNNING, jnp.int32),
         )
+        if self.verbose:
+            jax.debug.callback(lambda: print(_LOG_HEADER, flush=True), ordered=True)
+            kkt0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale)
+            _log_iteration(0, f0, kkt0, mu0)
         return state, Report(f0, True, 2)
 
     def step(self, problem, U, state):
@@ -455,7 +514,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         live = jnp.ones_like(sigma, dtype=bool).at[0].set(mask)
         dirn = self.direction(
             problem, S, U, sigma, z, state.lam, state.nu, mu, state.damping, k > 0, state.hard,
-            (state.penalty_H, state.penalty_O),
+            (state.penalty_H, state.penalty_O), state.majorise, state.row_scale,
         )  # fmt: skip
         finite = jnp.all(jnp.isfinite(dirn.dU)) & jnp.all(jnp.isfinite(dirn.dz))
         # Fraction to the boundary: sigma and z stay positive.
@@ -488,7 +547,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             f_t = self.objective(problem, S_t, U_t)
             d_t = self.defects(problem, S_t, U_t)
             h_t = self.goal_residual(problem, S_t)
-            c_t = self.inequalities(problem, S_t, U_t)
+            c_t = self.inequalities(problem, S_t, U_t, state.row_scale)
             theta_t = self._infeasibility(d_t, h_t, jnp.where(live, c_t + sig_t, 0.0), hard)
             phi_t = barrier_objective(f_t, sig_t, S_t)
             ok_finite = jnp.isfinite(phi_t) & jnp.isfinite(theta_t)
@@ -525,8 +584,12 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         lam_t = state.lam + alpha * (dirn.lam - state.lam)
         nu_t = state.nu + alpha * (dirn.nu - state.nu)
         grow = good & ~f_type
-        filt_t = jnp.where(grow, filt_t.at[k + 1].set((1 - gam) * theta), filt_t)
-        filt_p = jnp.where(grow, filt_p.at[k + 1].set(phi - gam * theta), filt_p)
+        # Entry 0 is the fixed theta_max; the others are reused in turn once all are taken
+        # (the filter is reset at every barrier update, so it rarely fills).
+        slot = 1 + state.filter_count % (_FILTER_SIZE - 1)
+        filt_t = jnp.where(grow, filt_t.at[slot].set((1 - gam) * theta), filt_t)
+        filt_p = jnp.where(grow, filt_p.at[slot].set(phi - gam * theta), filt_p)
+        filter_count = state.filter_count + grow.astype(jnp.int32)
 
         S_n = jnp.where(good, S_t, S)
         U_n = jnp.where(good, U_t, U)
@@ -542,7 +605,9 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             jnp.maximum(10.0 * state.damping, 1e-4 * state.scale),
         )
         # The barrier problem solved to 10 mu: lower mu, start a new filter.
-        kkt_own = self.kkt(problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, 0.0, goal=hard)
+        kkt_own = self.kkt(
+            problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, 0.0, goal=hard, row_scale=state.row_scale
+        )
         comp_mu = _max_abs(jnp.where(live, sig_n * z_n - mu, 0.0))
         kkt_mu = eqx.tree_at(lambda t: t.complementarity, kkt_own, comp_mu)
         h_n = self.goal_residual(problem, S_n)
@@ -570,6 +635,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         reset = update | switch | revert
         filt_t = jnp.where(reset, fresh_t, filt_t)
         filt_p = jnp.where(reset, fresh_p, filt_p)
+        filter_count = jnp.where(reset, 0, filter_count)
         converged = good & (error <= self.tol)
         stuck = damping > self.max_damping * state.scale
         # Infeasible: stuck while violating the constraints, or the elastic problem solved
@@ -589,6 +655,11 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             [StopReason.KKT, StopReason.NONFINITE, StopReason.INFEASIBLE, StopReason.DAMPING],
             default=RUNNING,
         ).astype(jnp.int32)
+        if self.verbose:
+            _log_iteration(
+                k + 1, f_n, kkt_own, mu, jnp.max(jnp.abs(dirn.dU), initial=0.0),
+                state.damping / state.scale, alpha, az, j, good, hard, dirn.exact,
+            )  # fmt: skip
         state = _IPState(
             S=S_n,
             sigma=sig_n,
@@ -601,9 +672,14 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             scale=state.scale,
             filter_theta=filt_t,
             filter_phi=filt_p,
+            filter_count=filter_count,
             error=error,
             infeasibility=theta_n,
             hard=hard_n,
+            # A step the boundary rule cut to a sliver: the elastic goal's model was an
+            # LP's; the next one is the majoriser's (back to the penalty's after a long step).
+            majorise=jnp.where(good, alpha_p < self.short_step, state.majorise),
+            row_scale=state.row_scale,
             switch_at=switch_at,
             penalty_H=state.penalty_H,
             penalty_O=state.penalty_O,
@@ -620,6 +696,44 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         feasibility tolerance; the interior-point slacks cannot), as IPOPT does."""
         cons = self._constraints(problem)
         return jnp.clip(p, cons.u_lower.astype(p.dtype), cons.u_upper.astype(p.dtype))
+
+
+_LOG_HEADER = (
+    "iter    objective    inf_pr   inf_du   compl   lg(mu)  ||du||  lg(rg) alpha_pr alpha_du"
+    "  ls  flags"
+)
+
+
+def _log_iteration(
+    k, f, kkt, mu, step=jnp.nan, damping=jnp.nan, alpha=jnp.nan, alpha_z=jnp.nan, backtracks=0,
+    accepted=True, hard=False, exact=False,
+) -> None:  # fmt: skip
+    """One line of the ``verbose`` log, in the columns of IPOPT's: the iteration, the
+    objective, the primal infeasibility (defects, goal, ``c + sigma``), the scaled dual
+    infeasibility, the complementarity, ``log10 mu``, the largest control step, ``log10``
+    of the relative damping (IPOPT's regularisation), the step sizes, the backtracks, and
+    flags: ``r`` rejected, ``g`` the goal an equality (else elastic), ``e`` the exact
+    Hessian (else Gauss-Newton)."""
+    jax.debug.callback(
+        _print_row, k, f, kkt.feasibility, kkt.stationarity / kkt.dual_scale,
+        kkt.complementarity, mu, step, damping, alpha, alpha_z, backtracks, accepted, hard,
+        exact, ordered=True,
+    )  # fmt: skip
+
+
+def _print_row(k, f, pr, du, cp, mu, step, rg, ap, az, j, accepted, hard, exact) -> None:
+    flags = ("" if accepted else "r") + ("g" if hard else "") + ("e" if exact else "")
+    lg = lambda x: f"{np.log10(x):6.1f}" if np.isfinite(x) and x > 0 else "     -"  # noqa: E731
+    num = lambda x: f"{float(x):8.2e}" if np.isfinite(x) else "       -"  # noqa: E731
+    print(
+        f"{int(k):4d} {float(f):14.7e} {num(pr)} {num(du)} {num(cp)} {lg(mu)} {num(step)} "
+        f"{lg(rg)} {num(ap)} {num(az)} {int(j):3d}  {flags}",
+        flush=True,
+    )
+
+
+_FILTER_SIZE = 64
+"""Entries of the line search's filter (a fixed size, whatever ``max_steps``)."""
 
 
 def elastic_goal(h: Array, barrier: Array, penalty: Array) -> tuple[Array, Array, Array]:
