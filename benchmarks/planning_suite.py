@@ -397,7 +397,8 @@ def _suite_system_class():
             s = SYSTEMS[self.kind]
             qs = [q[i] for i in range(s.state_dim)]
             us = [u[i] for i in range(s.control_dim)]
-            return jnp.stack(s.field(jnp, qs, us, *[self.params[i] for i in range(self.params.shape[0])]))
+            params = [self.params[i] for i in range(self.params.shape[0])]
+            return jnp.stack(s.field(jnp, qs, us, *params))
 
         def drift(self, q):
             return self.field(q, jnp.zeros(self.control_dim, q.dtype))

@@ -285,15 +285,11 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             + vdot(z, self.inequalities(problem, S, U, row_scale))
         )
 
-    def kkt(
-        self, problem, S, U, sigma, z, lam, nu, barrier=0.0, goal=True, row_scale=None
-    ) -> KKT:
+    def kkt(self, problem, S, U, sigma, z, lam, nu, barrier=0.0, goal=True, row_scale=None) -> KKT:
         """The KKT residuals of the barrier problem with parameter ``barrier`` (0: the
         original problem's); ``goal=False`` leaves the goal residual out of the
         feasibility (the elastic goal's own problem)."""
-        gS, gU = jax.grad(self.lagrangian, argnums=(1, 2))(
-            problem, S, U, lam, nu, z, row_scale
-        )
+        gS, gU = jax.grad(self.lagrangian, argnums=(1, 2))(problem, S, U, lam, nu, z, row_scale)
         stat = jnp.maximum(jnp.max(jnp.abs(gS[1:])), jnp.max(jnp.abs(gU)))
         feas = jnp.max(jnp.abs(self.defects(problem, S, U)))
         goal_miss = _max_abs(self.goal_residual(problem, S))
@@ -445,9 +441,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         # min(1, 100 / |grad c|_inf) at the start, so that rows in other units (an obstacle's
         # r^2 - |p - c|^2 at a kilometre's scale) enter the KKT tests and the filter alike.
         # The barrier problem's solution is the same (log(w sigma) = log w + log sigma).
-        Cq0, Cu0 = jax.vmap(jax.jacfwd(cons.node_values, argnums=(0, 1)))(
-            S0, p0, problem.grid.ts
-        )
+        Cq0, Cu0 = jax.vmap(jax.jacfwd(cons.node_values, argnums=(0, 1)))(S0, p0, problem.grid.ts)
         gmax = jnp.maximum(
             jnp.max(jnp.abs(Cq0), axis=-1, initial=0.0), jnp.max(jnp.abs(Cu0), axis=-1, initial=0.0)
         )
@@ -472,9 +466,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         theta0 = self._infeasibility(self.defects(problem, S0, p0), h0, c0 + sigma0, hard0)
         size = _FILTER_SIZE
         theta_max = 1e4 * jnp.maximum(1.0, theta0)
-        error0 = self.kkt(
-            problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale
-        ).error()
+        error0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale).error()
         state = _IPState(
             S=S0,
             sigma=sigma0,
