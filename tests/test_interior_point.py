@@ -303,3 +303,63 @@ def test_an_unreachable_goal_ends_infeasible_never_as_a_result(obstacles):
     assert np.max(np.abs(np.asarray(sol.states[-1]) - np.array([3.0, 3.0, 0.0]))) > 1.0
     with pytest.raises(Exception, match="infeasible"):
         trajrep.solve(slow, trajrep.InteriorPoint(), throw=True)
+
+
+def test_a_far_obstacle_of_any_size_changes_nothing(obstacles):
+    """An obstacle far from the path (inactive: its rows are large and negative, at any
+    radius) leaves the solution as it is: the same status and objective (rows are scaled by
+    their gradients, so a radius of 100 weighs as one of 1)."""
+    problem, sol = obstacles
+    cons = problem.constraints
+    objectives = []
+    for radius in (1.0, 100.0):
+        far = trajrep.Circle(jnp.array([1.5, -(radius + 20.0)]), radius)
+        p = eqx.tree_at(lambda p: p.constraints, problem, eqx.tree_at(
+            lambda c: c.obstacles, cons, (*cons.obstacles, far)))  # fmt: skip
+        s = trajrep.solve(p, trajrep.InteriorPoint())
+        assert s.status == trajrep.Status.CONVERGED, (radius, s.message)
+        objectives.append(float(s.error_final[0]))
+    np.testing.assert_allclose(objectives, float(sol.error_final[0]), rtol=1e-7)
+
+
+def test_verbose_prints_one_row_per_iteration(capfd):
+    problem = trajrep.planning.parallel_park(N)
+    sol = trajrep.solve(problem, trajrep.InteriorPoint(verbose=True))
+    out = capfd.readouterr().out.splitlines()
+    assert out[0].split()[:4] == ["iter", "objective", "inf_pr", "inf_du"]
+    rows = [line.split() for line in out[1:]]
+    assert [int(r[0]) for r in rows] == list(range(int(sol.num_steps + sol.num_rejected) + 1))
+    # The last row's objective is the solution's, and its KKT columns meet the tolerance.
+    assert float(rows[-1][1]) == pytest.approx(float(sol.error_final[0]), rel=1e-6)
+    assert max(float(rows[-1][2]), float(rows[-1][3])) <= 1e-9
+    # A solve without it prints nothing.
+    trajrep.solve(problem, trajrep.InteriorPoint())
+    assert capfd.readouterr().out == ""
+
+
+def test_memory_does_not_grow_with_max_steps():
+    """The solver's state (the filter among it) has the same size for any budget."""
+    problem = trajrep.planning.parallel_park(N)
+    p0 = problem.u0
+
+    def size(max_steps):
+        solver = trajrep.InteriorPoint(max_steps=max_steps)
+        shapes = jax.eval_shape(lambda p: solver.init(problem, p)[0], p0)
+        return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+
+    assert size(10**9) == size(10)
+
+
+def test_an_optimum_short_of_tol_is_converged_at_the_acceptable_level():
+    """A tol that rounding cannot reach (1e-16): the solve still ends converged, with the
+    reason ``acceptable`` (IPOPT's acceptable level) and the optimum of a solve to 1e-9;
+    with an acceptable level that cannot be reached either, it ends at the budget."""
+    problem = trajrep.planning.parallel_park(N)
+    ref = trajrep.solve(problem, trajrep.InteriorPoint())
+    assert ref.reason_name == "kkt"
+    sol = trajrep.solve(problem, trajrep.InteriorPoint(tol=1e-16))
+    assert sol.status == trajrep.Status.CONVERGED and sol.reason_name == "acceptable"
+    assert float(sol.error_final[0]) == pytest.approx(float(ref.error_final[0]), rel=1e-6)
+    budget = trajrep.InteriorPoint(tol=1e-16, acceptable_tol=1e-20, max_steps=60)
+    sol = trajrep.solve(problem, budget)
+    assert sol.status == trajrep.Status.MAX_STEPS, sol.message

@@ -84,6 +84,7 @@ class StopReason(enum.IntEnum):
     GRID = 14
     KKT = 15
     INFEASIBLE = 16
+    ACCEPTABLE = 17
 
     @property
     def status(self) -> Status:
@@ -141,6 +142,11 @@ _REASONS = {
     StopReason.KKT: (
         Status.CONVERGED,
         "the KKT conditions (stationarity, feasibility, complementarity) hold to tol",
+    ),
+    StopReason.ACCEPTABLE: (
+        Status.CONVERGED,
+        "the KKT conditions hold to acceptable_tol (IPOPT's acceptable level), for "
+        "acceptable_iter iterations in a row or at the end of the budget; not to tol",
     ),
     StopReason.INFEASIBLE: (
         Status.INFEASIBLE,

@@ -131,6 +131,7 @@ class _IPState(eqx.Module):
     filter_theta: Array  # filter entries; +inf entries are inert
     filter_phi: Array
     filter_count: Int[Array, ""]  # entries added since the last reset
+    acceptable_count: Int[Array, ""]  # iterations in a row at the acceptable level
     error: Array  # the KKT error E_0 at the current point
     infeasibility: Array  # theta at the current point
     hard: Bool[Array, ""]  # the goal is an equality (else elastic)
@@ -153,6 +154,11 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     Attributes:
         tol: converged when the scaled KKT error (stationarity, feasibility,
             complementarity, as IPOPT's ``tol``) is below it.
+        acceptable_tol, acceptable_iter: IPOPT's acceptable level: converged (reason
+            ``acceptable``) when the scaled KKT error has stayed below ``acceptable_tol``
+            (and the goal met) for ``acceptable_iter`` accepted iterations in a row, or is
+            below it at the last iteration of the budget: an optimum whose last digits the
+            Riccati sweeps' rounding keeps from ``tol`` is an optimum, not a budget stop.
         max_steps: iteration budget (accepted plus rejected).
         barrier_init: the initial barrier parameter ``mu_0``.
         barrier_decrease: ``kappa_mu`` of the barrier update ``min(kappa_mu mu, mu^1.5)``.
@@ -207,6 +213,8 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     """
 
     tol: float = 1e-9
+    acceptable_tol: float = 1e-6
+    acceptable_iter: int = eqx.field(static=True, default=15)
     max_steps: int = eqx.field(static=True, default=1000)
     barrier_init: float = 0.1
     barrier_decrease: float = 0.2
@@ -228,6 +236,8 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
 
     def __check_init__(self):
         check_positive("tol", self.tol)
+        check_positive("acceptable_tol", self.acceptable_tol)
+        check_int("acceptable_iter", self.acceptable_iter)
         check_int("max_steps", self.max_steps)
         check_positive("barrier_init", self.barrier_init)
         check_fraction("barrier_decrease", self.barrier_decrease)
@@ -319,7 +329,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     def direction(
         self, problem: Problem, S: Array, U: Array, sigma, z, lam, nu, barrier, damping,
         exact: bool | Array = True, hard: bool | Array = True, penalty_hessian=None,
-        majorise: bool | Array = False, row_scale=None,
+        majorise: bool | Array = False, row_scale=None, inertia_base=1e-8,
     ) -> Direction:  # fmt: skip
         """The primal-dual Newton direction at ``(S, U, sigma, z, lam, nu)`` for the barrier
         parameter ``barrier``, with the LM ``damping`` on the controls, by one Riccati solve.
@@ -409,7 +419,23 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
                     1,
                 )
                 curv = curv.at[:, : n + m, : n + m].add(block)
-                out = solve(curv)
+                # IPOPT's inertia correction on the Riccati recursion: where the exact
+                # stage blocks leave the reduced Hessian indefinite (a sweep breaks down),
+                # delta I is added on every state and control, from inertia_base, ten times
+                # more each try; Gauss-Newton only if all tries fail.
+                eye = jnp.eye(n + m, dtype=dtype)
+
+                def retry(carry):
+                    j, delta, _ = carry
+                    out = solve(curv.at[:, : n + m, : n + m].add(delta * eye))
+                    return j + 1, 10.0 * delta, out
+
+                base = jnp.asarray(inertia_base, dtype)
+                _, _, out = jax.lax.while_loop(
+                    lambda carry: (~carry[2][-1]) & (carry[0] < _INERTIA_TRIES),
+                    retry,
+                    (jnp.asarray(0), base, solve(curv)),
+                )
                 return jax.lax.cond(out[-1], lambda: out, gauss_newton), out[-1]
 
             (dS, dU, lam_new, nu_new, ok), used_exact = jax.lax.cond(
@@ -480,6 +506,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             filter_theta=jnp.full((size,), jnp.inf, dtype).at[0].set(theta_max),
             filter_phi=jnp.full((size,), jnp.inf, dtype).at[0].set(-jnp.inf),
             filter_count=jnp.asarray(0, jnp.int32),
+            acceptable_count=jnp.asarray(0, jnp.int32),
             error=error0,
             infeasibility=theta0,
             hard=hard0,
@@ -507,6 +534,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         dirn = self.direction(
             problem, S, U, sigma, z, state.lam, state.nu, mu, state.damping, k > 0, state.hard,
             (state.penalty_H, state.penalty_O), state.majorise, state.row_scale,
+            1e-4 * state.scale,
         )  # fmt: skip
         finite = jnp.all(jnp.isfinite(dirn.dU)) & jnp.all(jnp.isfinite(dirn.dz))
         # Fraction to the boundary: sigma and z stay positive.
@@ -629,6 +657,12 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         filt_p = jnp.where(reset, fresh_p, filt_p)
         filter_count = jnp.where(reset, 0, filter_count)
         converged = good & (error <= self.tol)
+        # IPOPT's acceptable level: the KKT error below acceptable_tol (and the goal met) for
+        # acceptable_iter iterations in a row, or at the last iteration of the budget.
+        acceptable = good & (error <= self.acceptable_tol) & (hard | (goal_miss <= self.tol))
+        count = jnp.where(acceptable, state.acceptable_count + 1, 0)
+        last = k + 1 >= self.max_steps
+        acceptable = (count >= self.acceptable_iter) | (last & acceptable)
         stuck = damping > self.max_damping * state.scale
         # Infeasible: stuck while violating the constraints, or the elastic problem solved
         # with the goal missed (its multipliers reached the penalty; a goal the penalty can
@@ -643,8 +677,14 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         infeasible = infeasible | (missed & update & (mu_n <= mu_min))
         infeasible = infeasible | (missed & good & (mu <= mu_min) & (kkt_own.error() <= loose))
         reason = jnp.select(
-            [converged, ~jnp.isfinite(f_n), infeasible, stuck],
-            [StopReason.KKT, StopReason.NONFINITE, StopReason.INFEASIBLE, StopReason.DAMPING],
+            [converged, ~jnp.isfinite(f_n), acceptable, infeasible, stuck],
+            [
+                StopReason.KKT,
+                StopReason.NONFINITE,
+                StopReason.ACCEPTABLE,
+                StopReason.INFEASIBLE,
+                StopReason.DAMPING,
+            ],
             default=RUNNING,
         ).astype(jnp.int32)
         if self.verbose:
@@ -665,6 +705,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             filter_theta=filt_t,
             filter_phi=filt_p,
             filter_count=filter_count,
+            acceptable_count=count.astype(jnp.int32),
             error=error,
             infeasibility=theta_n,
             hard=hard_n,
@@ -723,6 +764,10 @@ def _print_row(k, f, pr, du, cp, mu, step, rg, ap, az, j, accepted, hard, exact)
         flush=True,
     )
 
+
+_INERTIA_TRIES = 8
+"""Regularised exact sweeps before the Gauss-Newton Hessian (``delta`` up to ``1e7`` times
+its first value)."""
 
 _FILTER_SIZE = 64
 """Entries of the line search's filter (a fixed size, whatever ``max_steps``)."""
