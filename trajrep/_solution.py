@@ -91,6 +91,7 @@ class StopReason(enum.IntEnum):
     UNMET = 17
     STOPPED_SHORT = 18
     STATIONARY = 19
+    ACCEPTABLE = 20
 
     @property
     def status(self) -> Status:
@@ -148,6 +149,11 @@ _REASONS = {
     StopReason.KKT: (
         Status.CONVERGED,
         "the KKT conditions (stationarity, feasibility, complementarity) hold to tol",
+    ),
+    StopReason.ACCEPTABLE: (
+        Status.CONVERGED,
+        "the KKT conditions hold to acceptable_tol (IPOPT's acceptable level), for "
+        "acceptable_iter iterations in a row or at the end of the budget; not to tol",
     ),
     StopReason.INFEASIBLE: (
         Status.INFEASIBLE,
