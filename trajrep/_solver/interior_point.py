@@ -329,7 +329,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     def direction(
         self, problem: Problem, S: Array, U: Array, sigma, z, lam, nu, barrier, damping,
         exact: bool | Array = True, hard: bool | Array = True, penalty_hessian=None,
-        majorise: bool | Array = False, row_scale=None, inertia_base=1e-8,
+        majorise: bool | Array = False, row_scale=None,
     ) -> Direction:  # fmt: skip
         """The primal-dual Newton direction at ``(S, U, sigma, z, lam, nu)`` for the barrier
         parameter ``barrier``, with the LM ``damping`` on the controls, by one Riccati solve.
@@ -419,23 +419,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
                     1,
                 )
                 curv = curv.at[:, : n + m, : n + m].add(block)
-                # IPOPT's inertia correction on the Riccati recursion: where the exact
-                # stage blocks leave the reduced Hessian indefinite (a sweep breaks down),
-                # delta I is added on every state and control, from inertia_base, ten times
-                # more each try; Gauss-Newton only if all tries fail.
-                eye = jnp.eye(n + m, dtype=dtype)
-
-                def retry(carry):
-                    j, delta, _ = carry
-                    out = solve(curv.at[:, : n + m, : n + m].add(delta * eye))
-                    return j + 1, 10.0 * delta, out
-
-                base = jnp.asarray(inertia_base, dtype)
-                _, _, out = jax.lax.while_loop(
-                    lambda carry: (~carry[2][-1]) & (carry[0] < _INERTIA_TRIES),
-                    retry,
-                    (jnp.asarray(0), base, solve(curv)),
-                )
+                out = solve(curv)
                 return jax.lax.cond(out[-1], lambda: out, gauss_newton), out[-1]
 
             (dS, dU, lam_new, nu_new, ok), used_exact = jax.lax.cond(
@@ -534,7 +518,6 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         dirn = self.direction(
             problem, S, U, sigma, z, state.lam, state.nu, mu, state.damping, k > 0, state.hard,
             (state.penalty_H, state.penalty_O), state.majorise, state.row_scale,
-            1e-4 * state.scale,
         )  # fmt: skip
         finite = jnp.all(jnp.isfinite(dirn.dU)) & jnp.all(jnp.isfinite(dirn.dz))
         # Fraction to the boundary: sigma and z stay positive.
@@ -764,10 +747,6 @@ def _print_row(k, f, pr, du, cp, mu, step, rg, ap, az, j, accepted, hard, exact)
         flush=True,
     )
 
-
-_INERTIA_TRIES = 8
-"""Regularised exact sweeps before the Gauss-Newton Hessian (``delta`` up to ``1e7`` times
-its first value)."""
 
 _FILTER_SIZE = 64
 """Entries of the line search's filter (a fixed size, whatever ``max_steps``)."""
