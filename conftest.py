@@ -75,15 +75,16 @@ def pytest_configure(config):
 # first, so that both workers finish together, not one of them with a long file at the end.
 # Files not listed (new ones) count as UNLISTED_S. Only the order depends on these numbers.
 FILE_SECONDS = {
-    "tests/test_grad.py": 70,
+    "tests/test_grad.py": 130,
     "tests/test_integrate.py": 50,
-    "tests/test_cli.py": 45,
+    "tests/test_cli.py": 55,
+    "tests/test_statuses.py": 50,
     "tests/test_stiff_flow.py": 45,
     "tests/test_batch.py": 35,
     "notebooks/05_methods.ipynb": 35,
     "tests/test_methods.py": 30,
     "tests/test_app.py": 25,
-    "tests/test_interior_point.py": 25,
+    "tests/test_interior_point.py": 40,
     "notebooks/04_codesign.ipynb": 25,
     "tests/test_flow.py": 20,
     "notebooks/06_constraints.ipynb": 20,
@@ -100,6 +101,7 @@ FILE_SECONDS = {
     "tests/test_float32.py": 5,
     "tests/test_riccati.py": 5,
     "tests/test_io.py": 5,
+    "tests/test_history.py": 2,
     "tests/test_certificate.py": 5,
     "tests/test_plot.py": 4,
     "tests/test_ecsa.py": 4,
