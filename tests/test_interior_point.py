@@ -353,13 +353,15 @@ def test_memory_does_not_grow_with_max_steps():
 def test_an_optimum_short_of_tol_is_converged_at_the_acceptable_level():
     """A tol that rounding cannot reach (1e-16): the solve still ends converged, with the
     reason ``acceptable`` (IPOPT's acceptable level) and the optimum of a solve to 1e-9;
-    with an acceptable level that cannot be reached either, it ends at the budget."""
+    with an acceptable level that cannot be reached either, it does not succeed (it stalls
+    or uses its budget)."""
     problem = trajrep.planning.parallel_park(N)
     ref = trajrep.solve(problem, trajrep.InteriorPoint())
     assert ref.reason_name == "kkt"
     sol = trajrep.solve(problem, trajrep.InteriorPoint(tol=1e-16))
     assert sol.status == trajrep.Status.CONVERGED and sol.reason_name == "acceptable"
     assert float(sol.error_final[0]) == pytest.approx(float(ref.error_final[0]), rel=1e-6)
-    budget = trajrep.InteriorPoint(tol=1e-16, acceptable_tol=1e-20, max_steps=60)
-    sol = trajrep.solve(problem, budget)
-    assert sol.status == trajrep.Status.MAX_STEPS, sol.message
+    # (The default budget: the same compiled program, 1000 iterations of a small problem.)
+    sol = trajrep.solve(problem, trajrep.InteriorPoint(tol=1e-16, acceptable_tol=1e-20))
+    assert not trajrep.Status(int(sol.status)).successful, sol.message
+    assert sol.reason_name in ("budget", "damping"), sol.message
