@@ -211,3 +211,15 @@ def test_exact_hessian_needs_fewer_iterations_than_gauss_newton(multiple_shootin
     exact, gn, auto = multiple_shooting
     assert int(exact.num_steps) + int(exact.num_rejected) < int(gn.num_steps)
     assert int(auto.num_steps) + int(auto.num_rejected) < int(gn.num_steps)
+
+
+def test_multiple_shootings_memory_does_not_grow_with_max_steps():
+    problem = trajrep.paper.simulation(3, num_steps=12).problem
+    p0 = problem.u0
+
+    def size(max_steps):
+        solver = trajrep.MultipleShooting(max_steps=max_steps)
+        shapes = jax.eval_shape(lambda p: solver.init(problem, p)[0], p0)
+        return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+
+    assert size(10**9) == size(10**4) < 10**5

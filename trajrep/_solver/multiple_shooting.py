@@ -202,7 +202,7 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
         a0 = model0.grad / mass[:, None]
         scale = model_curvature(model0, a0) / vdot(a0, mass[:, None] * a0)
         scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
-        size = self.max_steps + 1
+        size = min(self.max_steps + 1, _FILTER_SIZE)
         # Entry 0 bounds theta.
         theta_max = 1e2 * (1.0 + jnp.sum(jnp.abs(S0)))
         state = _ShootingState(
@@ -290,8 +290,10 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
         )
         # An accepted h-type step enters the current point into the filter.
         grow = good & ~f_type
-        filt_t = jnp.where(grow, filt_t.at[k + 1].set(theta), filt_t)
-        filt_f = jnp.where(grow, filt_f.at[k + 1].set(f), filt_f)
+        # Entry k + 1; past the filter's size the oldest entries are reused in turn.
+        slot = 1 + k % (filt_t.shape[0] - 1)
+        filt_t = jnp.where(grow, filt_t.at[slot].set(theta), filt_t)
+        filt_f = jnp.where(grow, filt_f.at[slot].set(f), filt_f)
         S_next = jnp.where(good, S_new, S)
         U_next = jnp.where(good, U_new, U)
         f_next = jnp.where(good, f_new, f)
@@ -344,3 +346,8 @@ class MultipleShooting(AbstractIterativeSolver[_ShootingState]):
 
     def terminate(self, problem, p, state):
         return state.reason != RUNNING, state.reason
+
+
+_FILTER_SIZE = 1024
+"""The filter's entries at most (a budget beyond them reuses the oldest): memory that does
+not grow with ``max_steps``."""
