@@ -1,6 +1,6 @@
 """Statuses that tell the truth: saturated only at a plateau, converged at any optimum.
 
-The car is written as a user writes it (README, "Your own system"); its lane change is
+The car is the README's ("Your own system", as a user writes it); its lane change is
 admissible (a quintic lateral move from a straight, wheels-straight start), so a θ-flow
 that stops on it has stopped short, and an iterative method that stalls at its zero error
 has converged.
@@ -14,32 +14,16 @@ import numpy as np
 import pytest
 
 import trajrep
+from benchmarks.systems import NaturalCar
 
 jax.config.update("jax_enable_x64", True)
 
 N = 40
 
 
-class Car(trajrep.ControlAffineSystem):
-    state_dim = 4  # x, y, heading, steering angle
-    control_dim = 2  # speed, steering rate
-    wheelbase: jax.Array = eqx.field(converter=jnp.asarray, default=2.5)
-
-    def drift(self, q):
-        return jnp.zeros(4)
-
-    def control_matrix(self, q):
-        return jnp.array(
-            [
-                [jnp.cos(q[2]), 0.0],
-                [jnp.sin(q[2]), 0.0],
-                [jnp.tan(q[3]) / self.wheelbase, 0.0],
-                [0.0, 1.0],
-            ]
-        )
-
-    def output(self, q):
-        return q[:2]
+def Car():
+    """The README's car ("Your own system"), wheelbase 2.5 m."""
+    return NaturalCar(wheelbase=2.5)
 
 
 def lane(t):

@@ -476,7 +476,8 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         theta0 = self._infeasibility(self.defects(problem, S0, p0), h0, c0 + sigma0, hard0)
         size = _FILTER_SIZE
         theta_max = 1e4 * jnp.maximum(1.0, theta0)
-        error0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale).error()
+        kkt0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale)
+        error0 = kkt0.error()
         state = _IPState(
             S=S0,
             sigma=sigma0,
@@ -504,7 +505,6 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         )
         if self.verbose:
             jax.debug.callback(lambda: print(_LOG_HEADER, flush=True), ordered=True)
-            kkt0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale)
             _log_iteration(0, f0, kkt0, mu0)
         return state, Report(f0, True, 2)
 
