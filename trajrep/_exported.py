@@ -38,7 +38,6 @@ cache and switches both off together); the library never uses it by itself.
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
 import enum
 import functools
@@ -52,7 +51,6 @@ import pathlib
 import re
 import sys
 import sysconfig
-import tempfile
 import types
 import warnings
 from collections.abc import Callable
@@ -61,6 +59,8 @@ from typing import Any
 import equinox as eqx
 import jax
 import numpy as np
+
+from ._io import atomic_write
 
 SUFFIX = ".jaxexport"
 """File name ending of a stored program."""
@@ -673,15 +673,7 @@ class ProgramStore:
 
 
 def write_atomically(path: pathlib.Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` whole: into a temporary file beside it, then renamed over
-    it, so that a reader (another process, too) sees the old file or the new one, never a
-    part of one."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` to ``path`` whole (:func:`trajrep._io.atomic_write`), so that a reader
+    (another process, too) sees the old file or the new one, never a part of one."""
+    with atomic_write(path, "wb") as f:
+        f.write(data)
