@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import os
 import pathlib
-import tempfile
 
 import jax
+
+from ._io import probe_directory
 
 ENV_DIR = "TRAJREP_CACHE_DIR"
 """Environment variable: the cache directory (default :func:`default_cache_dir`)."""
@@ -61,10 +62,7 @@ def _check_directory(directory: pathlib.Path, source: str) -> None:
             f"{source} must be a directory for the compilation cache; got a file: {directory}"
         )
     try:
-        directory.mkdir(parents=True, exist_ok=True)
-        # Permission bits say little (root ignores them; a read-only mount): try it.
-        with tempfile.TemporaryFile(dir=directory, prefix=".probe-"):
-            pass
+        probe_directory(directory)
     except OSError as err:
         reason = err.strerror or type(err).__name__
         raise CacheDirectoryError(

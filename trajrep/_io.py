@@ -24,6 +24,7 @@ import math
 import os
 import secrets
 import stat
+import tempfile
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -99,6 +100,18 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[Any]:
             os.unlink(tmp)
         raise
     _fsync_directory(directory)
+
+
+def probe_directory(path: str | os.PathLike) -> None:
+    """Create the directory ``path`` if it is missing, and a file in it (removed at once).
+
+    Raises:
+        OSError: where ``path`` cannot take new files. Permission bits alone say little
+            (root ignores them; a read-only mount does not): the probe tries it.
+    """
+    os.makedirs(path, exist_ok=True)
+    with tempfile.TemporaryFile(dir=path, prefix=".probe-"):
+        pass
 
 
 def _fsync_directory(directory: str) -> None:

@@ -45,7 +45,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import textwrap
 import time
 from collections.abc import Callable, Sequence
@@ -62,7 +61,7 @@ import trajrep
 from trajrep._app import ApplicationSetup, setup_application
 from trajrep._cache import CacheDirectoryError
 from trajrep._exported import ProgramStore
-from trajrep._io import atomic_write
+from trajrep._io import atomic_write, probe_directory
 from trajrep._problem import DEFAULT_NUM_STEPS
 from trajrep._solve import check_entry
 from trajrep._solver._iterate import history_length
@@ -1328,9 +1327,7 @@ def _directory_error(option: str, path: Path) -> str | None:
     if path.exists() and not path.is_dir():
         return f"argument {option}: {str(path)!r} is a file, expected a directory"
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):  # a probe: may a file be created there?
-            pass
+        probe_directory(path)
     except OSError as exc:
         return f"argument {option}: cannot write into {str(path)!r}: {_one_line(exc)}"
     return None
