@@ -76,6 +76,7 @@ def pytest_configure(config):
 # Files not listed (new ones) count as UNLISTED_S. Only the order depends on these numbers.
 FILE_SECONDS = {
     "tests/test_grad.py": 130,
+    "tests/test_docs.py": 60,
     "tests/test_integrate.py": 50,
     "tests/test_cli.py": 55,
     "tests/test_statuses.py": 50,
