@@ -9,6 +9,7 @@ and listings ```text."""
 import ast
 import importlib
 import pathlib
+import pkgutil
 import re
 
 import matplotlib
@@ -19,14 +20,12 @@ import trajrep
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 API_PAGES = sorted((ROOT / "docs" / "api").glob("*.md"))
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("**/*.md"))]
-# The public modules beside trajrep's own namespace (trajrep.paper, ... are also in it).
-PUBLIC_MODULES = [
-    "trajrep.paper",
-    "trajrep.planning",
-    "trajrep.systems",
-    "trajrep.plot",
-    "trajrep.cli",
-]
+# trajrep's public modules (trajrep.paper, trajrep.plot, ...): those not named with an underscore.
+PUBLIC_MODULES = sorted(
+    f"trajrep.{module.name}"
+    for module in pkgutil.iter_modules(trajrep.__path__)
+    if not module.name.startswith("_")
+)
 # A fence: its indentation, its language (the info string's first word), its body, its end.
 FENCE = re.compile(
     r"^(?P<indent>[ \t]*)```(?P<lang>[^\s`]*)[^\n]*\n(?P<body>.*?)^(?P=indent)```[ \t]*$",
