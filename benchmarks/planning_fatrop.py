@@ -1,7 +1,7 @@
 """Constrained planning: trajrep's interior point, FATROP (with and without JIT) and IPOPT.
 
 ``python -m benchmarks.planning_fatrop [--rounds R] [--only NAME ...] [--suite] [--no-jit]
-[--json FILE]``
+[--jit-expand] [--json FILE]``
 
 FATROP (L. Vanroye, A. Sathya, J. De Schutter, W. Decré, "FATROP: A Fast Constrained Optimal
 Control Problem Solver for Robot Trajectory Optimization and Control", IROS 2023) is an
@@ -13,8 +13,10 @@ benchmark solves every problem of :func:`benchmarks.planning_ipopt.problems` (an
 * trajrep's ``InteriorPoint()`` (defaults, float64; ``benchmarks.planning.trajrep_problem``
   or ``benchmarks.planning_suite.trajrep_problem``);
 * FATROP on the stage-wise transcription below, its CasADi functions JIT-compiled
-  (:data:`JIT_OPTIONS`: ``jit=True``, the ``shell`` compiler, ``-O1``), and the same solver
-  with the functions evaluated by CasADi's SX virtual machine (no JIT);
+  (:data:`JIT_OPTIONS`: ``jit=True``, the ``shell`` compiler, ``-O1``; the code of the MX
+  graph, whose size does not grow with ``N``, or with ``--jit-expand`` that of the expanded
+  SX functions, see :func:`build_fatrop`), and the same solver with the expanded SX
+  functions evaluated by CasADi's virtual machine (no JIT);
 * IPOPT on :func:`benchmarks.planning_ipopt._build`'s multiple-shooting transcription
   (:data:`benchmarks.planning_ipopt.IPOPT_OPTIONS`).
 
@@ -312,9 +314,16 @@ def _solve_casadi(solver, args, unpack) -> dict:
     return dict(time_s=dt, states=X, control=U, stats=stats)
 
 
-_FATROP_FLAGS = {0: "Success", 1: "MaxIterExceeded", 2: "StopAtAcceptablePoint"}
-"""FATROP's return flags as they were observed here: 2 where the acceptable tolerance stopped
-it (``tol_acceptable``, ``acceptable_iter``), which CasADi reports as ``success = False``."""
+_FATROP_FLAGS = {
+    0: "Success",
+    1: "MaxIterExceeded",
+    2: "StopAtAcceptablePoint",
+    4: "Infeasible (flag 4)",
+}
+"""FATROP's return flags as they were observed here (its C interface gives numbers only): 2
+where the acceptable tolerance stopped it (``tol_acceptable``, ``acceptable_iter``), which
+CasADi reports as ``success = False``; 4 where it stopped in its restoration phase without
+reducing the constraint violation."""
 
 
 def _fatrop_status(stats: dict) -> str:
