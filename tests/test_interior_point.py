@@ -365,3 +365,69 @@ def test_an_optimum_short_of_tol_is_converged_at_the_acceptable_level():
     sol = trajrep.solve(problem, trajrep.InteriorPoint(tol=1e-16, acceptable_tol=1e-20))
     assert not trajrep.Status(int(sol.status)).successful, sol.message
     assert sol.reason_name in ("budget", "damping"), sol.message
+
+
+# --- warm starts ----------------------------------------------------------------------------
+
+
+def test_a_warm_start_after_an_obstacle_moved_converges_to_the_cold_solution(obstacles):
+    """The obstacle the path touches moved 2 cm: the solve from the previous primal-dual
+    point reaches the cold solve's optimum (1e-8 relative) in fewer iterations, and its
+    first point is the previous solution (its shooting states, slacks and multipliers)."""
+    problem, sol = obstacles
+    assert isinstance(sol.solver_state, trajrep.PrimalDual)
+    moved = eqx.tree_at(
+        lambda p: p.constraints.obstacles[0].center,
+        problem,
+        jnp.asarray(problem.constraints.obstacles[0].center) + 0.02,
+    )
+    cold = trajrep.solve(moved, trajrep.InteriorPoint())
+    warm = trajrep.solve(moved, trajrep.InteriorPoint(), warm_start=sol)
+    assert cold.status == warm.status == trajrep.Status.CONVERGED, (cold.message, warm.message)
+    np.testing.assert_allclose(warm.error_final, cold.error_final, rtol=1e-8)
+    iterations = lambda s: int(s.num_steps + s.num_rejected)  # noqa: E731
+    assert iterations(warm) < iterations(cold), (iterations(warm), iterations(cold))
+
+
+def test_a_warm_start_that_does_not_fit_is_a_clear_error(obstacles):
+    problem, sol = obstacles
+    free = trajrep.paper.simulation(3, num_steps=N).problem
+    with pytest.raises(TypeError, match="warm_start is not supported by GaussNewton"):
+        trajrep.solve(free, trajrep.GaussNewton(), warm_start=sol)
+    with pytest.raises(TypeError, match="warm_start must be a trajrep.Solution"):
+        trajrep.solve(problem, trajrep.InteriorPoint(), warm_start=sol.solver_state)
+    bare = eqx.tree_at(lambda s: s.solver_state, sol, None, is_leaf=lambda x: x is None)
+    with pytest.raises(ValueError, match="warm_start has no solver_state"):
+        trajrep.solve(problem, trajrep.InteriorPoint(), warm_start=bare)
+    longer = trajrep.planning.three_obstacles(N + 2)
+    with pytest.raises(ValueError, match=r"solver_state.states has shape \(13, 3\)"):
+        trajrep.solve(longer, trajrep.InteriorPoint(), warm_start=sol)
+
+
+# --- units ----------------------------------------------------------------------------------
+
+
+def test_a_problem_in_other_units_is_solved_alike():
+    """One unicycle problem through two circles written at a 1 m and at a 1024 m scale
+    (lengths, speeds and cost weights scaled together, so the objective is the same number):
+    the same status, objective (1e-7 relative) and iterations (within a factor 2; the elastic
+    goal's penalty is in the goal's own units), as the interior
+    point measures the variables in the problem's own units."""
+    from benchmarks import planning_suite as suite
+
+    records = []
+    for L in (1.0, 1024.0):
+        T = 5.0
+        ref = suite._problem(
+            f"units_{L}", "unicycle", [0, 0, 0], [L, L, 0], T, 20,
+            Q=[1 / L**2, 1 / L**2, 0.1], R=[(T / L) ** 2 * 0.1, 0.1], Qf=0.0,
+            u_lower=[-3 * L / T, -2.0], u_upper=[3 * L / T, 2.0],
+            obstacles=[(0.3 * L, 0.5 * L, 0.12 * L), (0.7 * L, 0.45 * L, 0.1 * L)],
+            u_guess=(0.3 * L / T, 0.0),
+        )  # fmt: skip
+        sol = trajrep.solve(suite.trajrep_problem(ref), trajrep.InteriorPoint())
+        assert sol.status == trajrep.Status.CONVERGED, (L, sol.message)
+        records.append((float(sol.error_final[0]), int(sol.num_steps + sol.num_rejected)))
+    (f1, k1), (f2, k2) = records
+    np.testing.assert_allclose(f2, f1, rtol=1e-7)
+    assert max(k1, k2) <= 2 * min(k1, k2), records

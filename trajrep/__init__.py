@@ -59,8 +59,10 @@ from ._solver import InteriorPoint as InteriorPoint
 from ._solver import LevenbergMarquardt as LevenbergMarquardt
 from ._solver import MultipleShooting as MultipleShooting
 from ._solver import OptaxMinimiser as OptaxMinimiser
+from ._solver import PrimalDual as PrimalDual
 from ._solver import Report as Report
 from ._solver import RosenbrockW as RosenbrockW
+from ._solver import Scaling as Scaling
 from ._solver import ThetaFlow as ThetaFlow
 from ._system import ControlAffineSystem as ControlAffineSystem
 from ._system import FunctionSystem as FunctionSystem

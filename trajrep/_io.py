@@ -185,8 +185,15 @@ def _status_name(status) -> str | list:
     return [Status(int(s)).name.lower() for s in a.ravel()]
 
 
+_NOT_SAVED = ("solver_state",)  # a solver's own warm-start pytree, not a result
+
+
 def _array_fields() -> list[str]:
-    return [f.name for f in dataclasses.fields(Solution) if not f.metadata.get("static", False)]
+    return [
+        f.name
+        for f in dataclasses.fields(Solution)
+        if not f.metadata.get("static", False) and f.name not in _NOT_SAVED
+    ]
 
 
 def _static_fields() -> list[str]:

@@ -10,6 +10,7 @@ in :class:`Solution`, so they survive ``jax.jit`` and ``jax.vmap``.
 from __future__ import annotations
 
 import enum
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -221,6 +222,10 @@ class Solution(eqx.Module):
         reason: the :class:`StopReason` code of the rule that fired (int32).
         num_steps: accepted θ-steps or iterations; num_rejected: rejected ones.
         num_evaluations: evaluations of rollout + derivative (+ pseudo-inverse or step).
+        solver_state: what a later solve of a neighbouring problem can start from
+            (``trajrep.solve(..., warm_start=sol)``), for solvers that warm start
+            (:class:`~trajrep.InteriorPoint`: its primal-dual point); else ``None``. Not
+            saved by :func:`~trajrep.save_solution`.
         progress_label: ``"theta"`` or ``"iteration"`` (static).
     """
 
@@ -241,6 +246,7 @@ class Solution(eqx.Module):
     num_steps: Int[Array, ""]
     num_rejected: Int[Array, ""]
     num_evaluations: Int[Array, ""]
+    solver_state: Any = None
     progress_label: str = eqx.field(static=True, default="theta")
 
     @property

@@ -48,6 +48,7 @@ def solve(
     solver: AbstractSolver | None = None,
     *,
     u0: Array | None = None,
+    warm_start: Solution | None = None,
     throw: bool = False,
 ) -> Solution:
     """Find the control that makes ``problem.system`` follow ``problem.task.desired``.
@@ -57,6 +58,11 @@ def solve(
         solver: the method; default :class:`ThetaFlow` (the paper's θ-flow (13)).
         u0: initial control parameters, overriding ``problem.u0`` (shape of
             ``problem.u0``). Batch over it with ``jax.vmap``.
+        warm_start: a previous :class:`Solution` of a neighbouring problem (the same
+            system, shapes and solver kind; e.g. the goal or an obstacle moved) to start
+            from: its control (unless ``u0`` is given) and its ``solver_state`` (for
+            :class:`InteriorPoint`: the shooting states, slacks, multipliers and barrier
+            parameter). Solvers with ``supports_warm_start`` only.
         throw: raise an error (also inside jit, through ``equinox``'s runtime errors)
             when the solve does not succeed (ends other than ``CONVERGED``,
             ``SATURATED`` or ``UNRESOLVED``); the message names the stop rule that fired.
@@ -80,8 +86,13 @@ def solve(
     """
     solver = ThetaFlow() if solver is None else solver
     check_entry(problem, solver)
+    if warm_start is not None:
+        check_warm_start(problem, solver, warm_start)
+        if u0 is None:
+            u0 = warm_start.control
     p0 = problem.u0 if u0 is None else check_initial_control(problem, u0)
-    sol = _solve(problem, solver, p0)
+    warm = None if warm_start is None else warm_start.solver_state
+    sol = _solve(problem, solver, p0, warm)
     return raise_unless_successful(sol) if throw else sol
 
 
@@ -115,10 +126,38 @@ def raise_unless_successful(sol: Solution) -> Solution:
     return eqx.tree_at(lambda s: s.status, sol, status)
 
 
+def check_warm_start(problem: Problem, solver: AbstractSolver, warm_start) -> None:
+    """The checks of ``solve``'s ``warm_start``: a solution, from a solver that warm
+    starts, whose state fits this problem."""
+    name = type(solver).__name__
+    if not solver.supports_warm_start:
+        raise TypeError(
+            f"trajrep.solve: warm_start is not supported by {name} (its supports_warm_start "
+            "is False); use a solver that warm starts, e.g. trajrep.InteriorPoint()"
+        )
+    if not isinstance(warm_start, Solution):
+        raise TypeError(
+            "trajrep.solve: warm_start must be a trajrep.Solution of a previous solve; got "
+            f"{type(warm_start).__name__}"
+        )
+    if warm_start.solver_state is None:
+        raise ValueError(
+            "trajrep.solve: warm_start has no solver_state to start from (it comes from a "
+            f"solver that does not warm start, or was loaded from a file); solve with {name} "
+            "first, or pass its control as u0"
+        )
+    if jnp.ndim(warm_start.status) != 0:
+        raise ValueError(
+            "trajrep.solve: warm_start must be a single solution; got a batch of shape "
+            f"{jnp.shape(warm_start.status)} (index one member, or vmap over solve)"
+        )
+    solver.check_warm_start(problem, warm_start.solver_state)
+
+
 @eqx.filter_jit
-def _solve(problem, solver, p0):
+def _solve(problem, solver, p0, warm=None):
     if isinstance(solver, AbstractIterativeSolver):
-        return _iterations(problem, solver, p0)
+        return _iterations(problem, solver, p0, warm)
     return solver.run(problem, p0)
 
 
@@ -146,10 +185,10 @@ def not_differentiable_message(solver: AbstractSolver) -> str:
 
 
 @eqx.filter_custom_jvp
-def _iterations(problem, solver, p0):
+def _iterations(problem, solver, p0, warm=None):
     """``solver.run``, whose derivative (forward or reverse) is a clear error at trace
     time instead of JAX's message from deep inside (or a derivative of the iterates)."""
-    return solver.run(problem, p0)
+    return solver.run(problem, p0, warm)
 
 
 @_iterations.def_jvp

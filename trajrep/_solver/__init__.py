@@ -20,6 +20,8 @@ from ._iterate import Report as Report
 from .gauss_newton import GaussNewton as GaussNewton
 from .gauss_newton import LevenbergMarquardt as LevenbergMarquardt
 from .interior_point import InteriorPoint as InteriorPoint
+from .interior_point import PrimalDual as PrimalDual
+from .interior_point import Scaling as Scaling
 from .multiple_shooting import MultipleShooting as MultipleShooting
 from .optax_minimiser import OptaxMinimiser as OptaxMinimiser
 from .rosenbrock import RosenbrockW as RosenbrockW

@@ -46,6 +46,7 @@ class AbstractSolver(eqx.Module):
     """
 
     supports_constraints: ClassVar[bool] = False
+    supports_warm_start: ClassVar[bool] = False
     """Whether the method imposes a problem's :class:`~trajrep.Constraints` (the entry
     points refuse a constrained problem otherwise, instead of ignoring its constraints)."""
 

@@ -85,8 +85,18 @@ class AbstractIterativeSolver(AbstractSolver, Generic[_State]):
         """The control to report (default: the last one)."""
         return p
 
-    def run(self, problem: Problem, p0: Array) -> Solution:
-        return iterate(self, problem, p0)
+    def solver_state(self, problem: Problem, p: Array, state: _State) -> Any:
+        """What a later solve can start from (:attr:`Solution.solver_state`), for solvers
+        with ``supports_warm_start``; default none."""
+        return None
+
+    def warm_init(self, problem: Problem, p0: Array, previous: Any) -> tuple[_State, Report]:
+        """``init`` from a previous solve's :attr:`~trajrep.Solution.solver_state`
+        (solvers with ``supports_warm_start``)."""
+        raise NotImplementedError(f"{type(self).__name__} does not warm start")
+
+    def run(self, problem: Problem, p0: Array, warm_start: Any = None) -> Solution:
+        return iterate(self, problem, p0, warm_start)
 
 
 class _Carry(eqx.Module):
@@ -100,10 +110,16 @@ class _Carry(eqx.Module):
     reason: Int[Array, ""]
 
 
-def iterate(solver: AbstractIterativeSolver, problem: Problem, p0: Array) -> Solution:
-    """Run ``solver`` from ``p0`` to a stop rule or its budget; return the :class:`Solution`."""
+def iterate(
+    solver: AbstractIterativeSolver, problem: Problem, p0: Array, warm_start: Any = None
+) -> Solution:
+    """Run ``solver`` from ``p0`` (and a previous solve's ``solver_state``, if given) to a
+    stop rule or its budget; return the :class:`Solution`."""
     dtype = p0.dtype
-    state, report = solver.init(problem, p0)
+    if warm_start is None:
+        state, report = solver.init(problem, p0)
+    else:
+        state, report = solver.warm_init(problem, p0, warm_start)
     value0 = jnp.asarray(report.value, dtype)
     size = history_length(solver.max_steps)
     history_x = jnp.full((size,), jnp.inf, dtype).at[0].set(0.0)
@@ -154,4 +170,5 @@ def iterate(solver: AbstractIterativeSolver, problem: Problem, p0: Array) -> Sol
         num_rejected=out.iterations - out.accepted,
         num_evaluations=out.evaluations + 1,
         progress_label="iteration",
+        solver_state=solver.solver_state(problem, p, out.state),
     )

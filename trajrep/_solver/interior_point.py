@@ -37,10 +37,18 @@ goal's problem is solved at the smallest barrier with the goal missed, the solve
 ends :attr:`~trajrep.Status.INFEASIBLE`. The control is then reported from a
 rollout, as for every iterative method.
 
-Scaling, as IPOPT's gradient-based scaling: each inequality row is multiplied, once at the
-start, by ``min(1, 100 / |grad c_k|_inf)``, so that rows in other units (an obstacle's
-``r^2 - |p - c|^2`` at a kilometre's scale) weigh alike in the KKT tests and the filter; the
-barrier problem's solution does not change (``log(w sigma) = log w + log sigma``).
+Scaling: the variables are measured in units of the problem's own size (:class:`Scaling`:
+per state component, how far the start or the goal moves from ``q0``; per control, the
+half-width of its bounds), in which the KKT tests, the filter's infeasibility, the LM damping
+and the goal switch are taken (the Newton direction itself does not depend on units); and,
+as IPOPT's gradient-based scaling, each inequality row is multiplied, once at the start, by
+``min(1, 100 / |grad c_k|_inf)`` (the gradient in those units), so that rows in other units
+(an obstacle's ``r^2 - |p - c|^2`` at a kilometre's scale) weigh alike; the barrier
+problem's solution does not change (``log(w sigma) = log w + log sigma``).
+
+Warm start: a solve can begin at a previous solve's primal-dual point (:class:`PrimalDual`,
+``trajrep.solve(..., warm_start=sol)``), for a neighbouring problem (a goal or an obstacle
+moved, a new start state).
 """
 
 from __future__ import annotations
@@ -118,6 +126,84 @@ class KKT(eqx.Module):
         )
 
 
+class Scaling(eqx.Module):
+    """The units the interior point measures the variables in (a diagonal change of variables
+    ``q = D_q q~``, ``u = D_u u~``, as IPOPT's user scaling).
+
+    The Newton direction does not depend on them; what does is everything that compares
+    sizes: the LM damping on the controls, the KKT tests, the filter's infeasibility, the
+    elastic goal's penalty and switch. Measured in these units, a problem written in
+    kilometres is solved as the same problem in metres.
+
+    Attributes:
+        state: ``D_q``, ``(n,)``: per component, how far the start guess's rollout and the
+            goal move from ``q0``; where neither moves, the half-width of a finite state
+            bound, else 1.
+        control: ``D_u``, ``(m,)``: the half-width of a finite control bound; else the
+            start guess's largest magnitude; else 1.
+
+    Each is rounded to a power of two, so that scaling is exact in floating point.
+    """
+
+    state: Array
+    control: Array
+
+    @staticmethod
+    def ones(n: int, m: int, dtype) -> Scaling:
+        return Scaling(jnp.ones((n,), dtype), jnp.ones((m,), dtype))
+
+    @staticmethod
+    def of(cons: Constraints, S0: Array, U0: Array) -> Scaling:
+        """The units of a problem with constraints ``cons``, from the start guess's control
+        samples ``U0`` and their rollout ``S0``."""
+        q0 = S0[0]
+        move = jnp.max(jnp.abs(S0 - q0), axis=0)
+        if cons.goal_indices:
+            idx = np.asarray(cons.goal_indices)
+            move = move.at[idx].max(jnp.abs(cons.terminal(q0)))
+        tiny = 1e-8 * (1.0 + jnp.abs(q0))
+        box = 0.5 * (cons.q_upper - cons.q_lower).astype(S0.dtype)
+        box = jnp.where(jnp.isfinite(box) & (box > 0), box, 1.0)
+        state = jnp.where(move > tiny, move, box)
+        width = 0.5 * (cons.u_upper - cons.u_lower).astype(U0.dtype)
+        size = jnp.max(jnp.abs(U0), axis=0)
+        control = jnp.where(
+            jnp.isfinite(width) & (width > 0), width, jnp.where(size > 0, size, 1.0)
+        )
+        return Scaling(_power_of_two(state), _power_of_two(control))
+
+
+def _power_of_two(x: Array) -> Array:
+    return jnp.exp2(jnp.round(jnp.log2(x)))
+
+
+class PrimalDual(eqx.Module):
+    """An interior-point solve's primal-dual point: what a later solve of a neighbouring
+    problem starts from (:attr:`~trajrep.Solution.solver_state`, and
+    ``trajrep.solve(..., warm_start=sol)``).
+
+    Attributes:
+        states: the shooting states ``s_k``, ``(N + 1, n)``.
+        slacks: ``sigma > 0`` of the inequality rows, ``(N + 1, nc)`` (rows scaled by
+            ``row_scale``).
+        multipliers: ``z > 0`` of the inequality rows, ``(N + 1, nc)``.
+        defect_multipliers: ``lam`` of the defects ``d_k``, ``(N, n)``.
+        goal_multipliers: ``nu`` of the goal ``h(s_N) = 0``, ``(ne,)``.
+        barrier: the barrier parameter ``mu``.
+        row_scale: the inequality rows' scale factors, ``(N + 1, nc)``.
+        scaling: the variables' units (:class:`Scaling`).
+    """
+
+    states: Array
+    slacks: Array
+    multipliers: Array
+    defect_multipliers: Array
+    goal_multipliers: Array
+    barrier: Array
+    row_scale: Array
+    scaling: Scaling
+
+
 class _IPState(eqx.Module):
     S: Array  # shooting states (N + 1, n)
     sigma: Array  # slacks (N + 1, nc)
@@ -137,6 +223,7 @@ class _IPState(eqx.Module):
     hard: Bool[Array, ""]  # the goal is an equality (else elastic)
     majorise: Bool[Array, ""]  # the elastic goal's model curvature is the majoriser's
     row_scale: Array  # the inequality rows' scale factors (N + 1, nc), fixed at the start
+    scaling: Scaling  # the variables' units, fixed at the start
     switch_at: Array  # the goal residual below which the elastic goal becomes hard
     penalty_H: Array  # the quadratic control penalty's Hessian blocks (constant)
     penalty_O: Array
@@ -157,8 +244,9 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         acceptable_tol, acceptable_iter: IPOPT's acceptable level: converged (reason
             ``acceptable``) when the scaled KKT error has stayed below ``acceptable_tol``
             (and the goal met) for ``acceptable_iter`` accepted iterations in a row, or is
-            below it at the last iteration of the budget: an optimum whose last digits the
-            Riccati sweeps' rounding keeps from ``tol`` is an optimum, not a budget stop.
+            below it at the last iteration of the budget or where the solve stalls: an
+            optimum whose last digits the Riccati sweeps' rounding keeps from ``tol`` is an
+            optimum, not a budget stop.
         max_steps: iteration budget (accepted plus rejected).
         barrier_init: the initial barrier parameter ``mu_0``.
         barrier_decrease: ``kappa_mu`` of the barrier update ``min(kappa_mu mu, mu^1.5)``.
@@ -199,12 +287,18 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         goal_penalty: the ``l1`` penalty weight of the elastic goal; must exceed the
             goal multipliers' size at the solution.
         goal_switch: the elastic goal becomes an equality once the goal residual's
-            largest component is below this, in the goal's own units (Newton's method
+            largest component is below this, relative to the goal's scale (the state
+            units of :class:`Scaling`: how far the start moves from ``q0`` or the goal is
+            from it, so that the switch comes at the same stage of a solve in millimetres
+            or in kilometres) (Newton's method
             on the equality converges fast once the linearised goal is reachable; the
             elastic penalty's curvature grows as ``1 / mu`` near the goal). A start
             already this close begins with the equality; when no step passes with the
             equality, the goal is elastic again until 100 times closer.
         integrator: the RK4 integrator whose step defines the defects.
+        warm_barrier: the smallest barrier parameter a warm start
+            (``trajrep.solve(..., warm_start=sol)``) begins with; the previous solve's
+            ``mu`` if larger (see :meth:`warm_init`).
         verbose: print one line per iteration, in the columns of IPOPT's log (the
             objective, the primal and dual infeasibility, the complementarity, ``mu``, the
             step, the damping, the step sizes, the backtracks; see ``_log_iteration``), as
@@ -231,8 +325,10 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
     goal_switch: float = 0.1
     integrator: RK4 = RK4()
     verbose: bool = eqx.field(static=True, default=False)
+    warm_barrier: float = 1e-9
 
     supports_constraints: ClassVar[bool] = True
+    supports_warm_start: ClassVar[bool] = True
 
     def __check_init__(self):
         check_positive("tol", self.tol)
@@ -251,6 +347,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         check_choice("goal", self.goal, ("elastic", "equality"))
         check_positive("goal_penalty", self.goal_penalty)
         check_nonnegative("goal_switch", self.goal_switch)
+        check_positive("warm_barrier", self.warm_barrier)
         check_instance("integrator", self.integrator, RK4, "trajrep.RK4")
 
     def check(self, problem: Problem) -> None:
@@ -295,14 +392,22 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             + vdot(z, self.inequalities(problem, S, U, row_scale))
         )
 
-    def kkt(self, problem, S, U, sigma, z, lam, nu, barrier=0.0, goal=True, row_scale=None) -> KKT:
+    def kkt(
+        self, problem, S, U, sigma, z, lam, nu, barrier=0.0, goal=True, row_scale=None,
+        scaling=None,
+    ) -> KKT:  # fmt: skip
         """The KKT residuals of the barrier problem with parameter ``barrier`` (0: the
         original problem's); ``goal=False`` leaves the goal residual out of the
-        feasibility (the elastic goal's own problem)."""
+        feasibility (the elastic goal's own problem). Measured in the units ``scaling``
+        (:class:`Scaling`; default: the problem's own)."""
+        if scaling is None:
+            scaling = Scaling.ones(S.shape[1], U.shape[1], U.dtype)
         gS, gU = jax.grad(self.lagrangian, argnums=(1, 2))(problem, S, U, lam, nu, z, row_scale)
-        stat = jnp.maximum(jnp.max(jnp.abs(gS[1:])), jnp.max(jnp.abs(gU)))
-        feas = jnp.max(jnp.abs(self.defects(problem, S, U)))
-        goal_miss = _max_abs(self.goal_residual(problem, S))
+        stat = jnp.maximum(
+            jnp.max(jnp.abs(gS[1:] * scaling.state)), jnp.max(jnp.abs(gU * scaling.control))
+        )
+        feas = jnp.max(jnp.abs(self.defects(problem, S, U) / scaling.state))
+        goal_miss = _max_abs(self._scaled_goal(problem, S, scaling))
         feas = jnp.maximum(feas, jnp.where(goal, goal_miss, 0.0))
         feas = jnp.maximum(feas, _max_abs(self.inequalities(problem, S, U, row_scale) + sigma))
         live = (
@@ -314,31 +419,47 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         # IPOPT's s_d: large multipliers make an absolute stationarity test too strict.
         count = lam.size + nu.size + z.size
         s_max = 100.0
-        total = jnp.sum(jnp.abs(lam)) + jnp.sum(jnp.abs(nu)) + jnp.sum(jnp.abs(z))
+        total = (
+            jnp.sum(jnp.abs(lam * scaling.state))
+            + jnp.sum(jnp.abs(nu * self._goal_scale(problem, scaling)))
+            + jnp.sum(jnp.abs(z))
+        )
         s_d = jnp.maximum(s_max, total / max(count, 1)) / s_max
         return KKT(stat, feas, comp, s_d)
 
-    def _infeasibility(self, d, h, r, hard):
-        """The filter's ``theta``: the l1 norm of the equalities (the elastic goal is in
-        the barrier objective instead, while ``hard`` is false)."""
-        theta = jnp.sum(jnp.abs(d)) + jnp.sum(jnp.abs(r))
+    def _infeasibility(self, d, h, r, hard, scaling: Scaling):
+        """The filter's ``theta``: the l1 norm of the equalities, in the units ``scaling``
+        (``h`` already in them; the elastic goal is in the barrier objective instead, while
+        ``hard`` is false)."""
+        theta = jnp.sum(jnp.abs(d / scaling.state)) + jnp.sum(jnp.abs(r))
         return theta + jnp.where(hard, jnp.sum(jnp.abs(h)), 0.0)
+
+    def _goal_scale(self, problem: Problem, scaling: Scaling) -> Array:
+        idx = np.asarray(self._constraints(problem).goal_indices, dtype=int)
+        return scaling.state[idx]
+
+    def _scaled_goal(self, problem: Problem, S: Array, scaling: Scaling) -> Array:
+        """The goal residual ``h(s_N)`` in the units ``scaling``."""
+        return self.goal_residual(problem, S) / self._goal_scale(problem, scaling)
 
     # --- the Newton direction ------------------------------------------------------------
 
     def direction(
         self, problem: Problem, S: Array, U: Array, sigma, z, lam, nu, barrier, damping,
         exact: bool | Array = True, hard: bool | Array = True, penalty_hessian=None,
-        majorise: bool | Array = False, row_scale=None,
+        majorise: bool | Array = False, row_scale=None, scaling=None,
     ) -> Direction:  # fmt: skip
         """The primal-dual Newton direction at ``(S, U, sigma, z, lam, nu)`` for the barrier
         parameter ``barrier``, with the LM ``damping`` on the controls, by one Riccati solve.
         ``exact``: try the exact Hessian of the Lagrangian first; ``hard``: the goal as an
         equality of the Riccati solve (else elastic); ``penalty_hessian``: the control
         penalty's Hessian blocks ``(H, O)`` if known (the penalty is quadratic: its Hessian
-        is the same at every point)."""
+        is the same at every point); ``scaling``: the units (:class:`Scaling`) of the
+        damping and the elastic goal."""
         dtype = U.dtype
         n, m = S.shape[1], U.shape[1]
+        if scaling is None:
+            scaling = Scaling.ones(n, m, dtype)
         cons = self._constraints(problem)
         grid = problem.grid
         mass = problem.control.mass_diagonal(grid)
@@ -362,7 +483,8 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         barrier_curv = jnp.einsum("kci,kc,kcj->kij", Cx, Sig, Cx)
         gq = jnp.einsum("kci,kc->ki", Cq, b)
         gu = g_pen + jnp.einsum("kci,kc->ki", Cu, b)
-        Hd = H + (damping * mass)[:, None, None] * jnp.eye(m, dtype=dtype)
+        # The LM term damping |du~|^2 in the scaled controls u~ = u / D_u.
+        Hd = H + (damping * mass)[:, None, None] * jnp.diag(1.0 / scaling.control**2)
         e0 = jnp.zeros_like(S[0])
         ne = len(cons.goal_indices)
         zeros_curv = jnp.zeros((S.shape[0], n + 2 * m, n + 2 * m), dtype)
@@ -380,6 +502,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             else:
                 E = jnp.eye(n, dtype=dtype)[np.asarray(cons.goal_indices)]
                 h = cons.terminal(S[-1])
+                sg = self._goal_scale(problem, scaling)
 
                 def equality():
                     return riccati(gq, curv, (E, h))
@@ -392,7 +515,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
                     # from the goal the penalty's own, mu / h^2, is nearly none, and the step
                     # is an LP's, as long as the boundary rule allows; with it, the step
                     # heads for the linearised goal, as the equality's does.
-                    major = self.goal_penalty / jnp.maximum(jnp.abs(h), self.goal_switch)
+                    major = self.goal_penalty / jnp.maximum(jnp.abs(h), self.goal_switch * sg)
                     model = jnp.where(majorise, jnp.maximum(curv_h, major), curv_h)
                     curv_e = curv.at[-1, :n, :n].add(E.T @ (model[:, None] * E))
                     dS, dU, lam_new, _ = riccati(gq.at[-1].add(E.T @ nu_h), curv_e, None)
@@ -446,14 +569,16 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         dtype = p0.dtype
         cons = self._constraints(problem)
         S0 = self.integrator.rollout(problem, p0)
-        f0 = self.objective(problem, S0, p0)
+        scaling = Scaling.of(cons, S0, p0)
         # IPOPT's gradient-based scaling: each inequality row (per node) times
         # min(1, 100 / |grad c|_inf) at the start, so that rows in other units (an obstacle's
         # r^2 - |p - c|^2 at a kilometre's scale) enter the KKT tests and the filter alike.
         # The barrier problem's solution is the same (log(w sigma) = log w + log sigma).
         Cq0, Cu0 = jax.vmap(jax.jacfwd(cons.node_values, argnums=(0, 1)))(S0, p0, problem.grid.ts)
+        # (The gradient with respect to the scaled variables.)
         gmax = jnp.maximum(
-            jnp.max(jnp.abs(Cq0), axis=-1, initial=0.0), jnp.max(jnp.abs(Cu0), axis=-1, initial=0.0)
+            jnp.max(jnp.abs(Cq0 * scaling.state), axis=-1, initial=0.0),
+            jnp.max(jnp.abs(Cu0 * scaling.control), axis=-1, initial=0.0),
         )
         row_scale = jnp.where(gmax > 100.0, 100.0 / jnp.where(gmax > 100.0, gmax, 1.0), 1.0)
         mask = jnp.asarray(cons.node_mask(row_scale.shape[1]))
@@ -462,21 +587,110 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         c0 = cons.values(S0, p0, problem.grid.ts) * row_scale
         sigma0 = self._slacks(c0, mask)
         mu0 = jnp.asarray(self.barrier_init, dtype)
-        z0 = mu0 / sigma0
-        lam0 = jnp.zeros_like(S0[1:])
-        nu0 = jnp.zeros((len(cons.goal_indices),), dtype)
-        # Damping scale: the Gauss-Newton curvature of the objective per unit control.
+        point = PrimalDual(
+            states=S0,
+            slacks=sigma0,
+            multipliers=mu0 / sigma0,
+            defect_multipliers=jnp.zeros_like(S0[1:]),
+            goal_multipliers=jnp.zeros((len(cons.goal_indices),), dtype),
+            barrier=mu0,
+            row_scale=row_scale,
+            scaling=scaling,
+        )
+        return self._start(problem, p0, point)
+
+    def warm_init(self, problem, p0, previous: PrimalDual):
+        """``init`` from a previous solve's primal-dual point (:attr:`Solution.solver_state`):
+        its shooting states (``s_0`` set to this problem's ``q0``), slacks, multipliers, row
+        scale and units; the barrier parameter at least ``warm_barrier``, the multipliers
+        ``z`` at least ``warm_barrier / sigma`` (so that a constraint that the change makes
+        active can take its multiplier without the boundary rule cutting the step), the
+        filter and the damping new."""
+        dtype = p0.dtype
+        mu0 = jnp.maximum(jnp.asarray(previous.barrier, dtype), self.warm_barrier)
+        sigma = jnp.asarray(previous.slacks, dtype)
+        point = PrimalDual(
+            states=jnp.asarray(previous.states, dtype).at[0].set(problem.q0.astype(dtype)),
+            slacks=sigma,
+            multipliers=jnp.maximum(jnp.asarray(previous.multipliers, dtype), mu0 / sigma),
+            defect_multipliers=jnp.asarray(previous.defect_multipliers, dtype),
+            goal_multipliers=jnp.asarray(previous.goal_multipliers, dtype),
+            barrier=mu0,
+            row_scale=jnp.asarray(previous.row_scale, dtype),
+            scaling=jax.tree.map(lambda x: jnp.asarray(x, dtype), previous.scaling),
+        )
+        # The previous solution met its goal, so the linearised goal is reachable from it:
+        # Newton's method on the goal equality from the start (elastic again if no step
+        # passes, as after any switch).
+        return self._start(problem, p0, point, hard=True)
+
+    def check_warm_start(self, problem: Problem, previous) -> None:
+        """``previous`` is a :class:`PrimalDual` of this problem's shapes."""
+        if not isinstance(previous, PrimalDual):
+            raise TypeError(
+                "trajrep.solve: warm_start's solver_state must come from an InteriorPoint "
+                f"solve (a PrimalDual); got {type(previous).__name__}"
+            )
+        cons = self._constraints(problem)
+        S = jax.ShapeDtypeStruct((problem.grid.num_steps + 1, problem.system.state_dim), float)
+        rows = jax.eval_shape(cons.values, S, problem.u0, problem.grid.ts).shape
+        want = {
+            "states": S.shape,
+            "slacks": rows,
+            "multipliers": rows,
+            "goal_multipliers": (len(cons.goal_indices),),
+        }
+        for name, shape in want.items():
+            got = tuple(jnp.shape(getattr(previous, name)))
+            if got != shape:
+                raise ValueError(
+                    f"trajrep.solve: warm_start does not fit this problem: its solver_state."
+                    f"{name} has shape {got}, this problem needs {shape} (the same system, "
+                    "number of steps, constraint rows and goal components)"
+                )
+
+    def solver_state(self, problem, p, state) -> PrimalDual:
+        return PrimalDual(
+            states=state.S,
+            slacks=state.sigma,
+            multipliers=state.z,
+            defect_multipliers=state.lam,
+            goal_multipliers=state.nu,
+            barrier=state.barrier,
+            row_scale=state.row_scale,
+            scaling=state.scaling,
+        )
+
+    def _start(self, problem, p0, point: PrimalDual, hard: bool = False):
+        """The state at the primal-dual ``point`` (a cold or a warm start); ``hard``: the
+        goal an equality from the start."""
+        dtype = p0.dtype
+        cons = self._constraints(problem)
+        S0, sigma0, z0 = point.states, point.slacks, point.multipliers
+        lam0, nu0, mu0 = point.defect_multipliers, point.goal_multipliers, point.barrier
+        row_scale, scaling = point.row_scale, point.scaling
+        f0 = self.objective(problem, S0, p0)
+        c0 = cons.values(S0, p0, problem.grid.ts) * row_scale
+        # Damping scale: the Gauss-Newton curvature of the objective per unit (scaled)
+        # control.
         D = output_jacobians(problem, S0, residual_weights(problem, S0)[0])
         H, O = penalty_blocks(problem, p0)
         mass = problem.control.mass_diagonal(problem.grid)
-        scale = (jnp.sum(D**2) + jnp.sum(jnp.abs(H))) / jnp.sum(mass) / p0.shape[1]
+        su = scaling.control
+        scale = jnp.sum((D * scaling.state) ** 2) + jnp.sum(jnp.abs(H * su[:, None] * su))
+        scale = scale / jnp.sum(mass) / p0.shape[1]
         scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
-        h0 = self.goal_residual(problem, S0)
-        hard0 = jnp.asarray(self.goal == "equality") | (_max_abs(h0) <= self.goal_switch)
-        theta0 = self._infeasibility(self.defects(problem, S0, p0), h0, c0 + sigma0, hard0)
+        h0 = self._scaled_goal(problem, S0, scaling)
+        hard0 = jnp.asarray(self.goal == "equality" or hard) | (_max_abs(h0) <= self.goal_switch)
+        d0 = self.defects(problem, S0, p0)
+        mask = jnp.asarray(cons.node_mask(sigma0.shape[1]))
+        live = jnp.ones_like(sigma0, dtype=bool).at[0].set(mask)
+        theta0 = self._infeasibility(d0, h0, jnp.where(live, c0 + sigma0, 0.0), hard0, scaling)
         size = _FILTER_SIZE
         theta_max = 1e4 * jnp.maximum(1.0, theta0)
-        kkt0 = self.kkt(problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale)
+        kkt0 = self.kkt(
+            problem, S0, p0, sigma0, z0, lam0, nu0, row_scale=row_scale, scaling=scaling
+        )
         error0 = kkt0.error()
         state = _IPState(
             S=S0,
@@ -497,6 +711,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             hard=hard0,
             majorise=jnp.asarray(False),
             row_scale=row_scale,
+            scaling=scaling,
             switch_at=jnp.asarray(self.goal_switch, dtype),
             penalty_H=H,
             penalty_O=O,
@@ -517,7 +732,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         live = jnp.ones_like(sigma, dtype=bool).at[0].set(mask)
         dirn = self.direction(
             problem, S, U, sigma, z, state.lam, state.nu, mu, state.damping, k > 0, state.hard,
-            (state.penalty_H, state.penalty_O), state.majorise, state.row_scale,
+            (state.penalty_H, state.penalty_O), state.majorise, state.row_scale, state.scaling,
         )  # fmt: skip
         finite = jnp.all(jnp.isfinite(dirn.dU)) & jnp.all(jnp.isfinite(dirn.dz))
         # Fraction to the boundary: sigma and z stay positive.
@@ -526,6 +741,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         alpha_z = _max_step(z, dirn.dz, tau, live)
 
         hard = state.hard
+        scaling = state.scaling
 
         def elastic_term(S_):
             h_ = self.goal_residual(problem, S_)
@@ -549,9 +765,10 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             sig_t = jnp.where(live, sigma + alpha * dirn.dsigma, 1.0)
             f_t = self.objective(problem, S_t, U_t)
             d_t = self.defects(problem, S_t, U_t)
-            h_t = self.goal_residual(problem, S_t)
+            h_t = self._scaled_goal(problem, S_t, scaling)
             c_t = self.inequalities(problem, S_t, U_t, state.row_scale)
-            theta_t = self._infeasibility(d_t, h_t, jnp.where(live, c_t + sig_t, 0.0), hard)
+            r_t = jnp.where(live, c_t + sig_t, 0.0)
+            theta_t = self._infeasibility(d_t, h_t, r_t, hard, scaling)
             phi_t = barrier_objective(f_t, sig_t, S_t)
             ok_finite = jnp.isfinite(phi_t) & jnp.isfinite(theta_t)
             in_filter = jnp.all((theta_t <= (1 - gam) * filt_t) | (phi_t <= filt_p - gam * filt_t))
@@ -609,13 +826,15 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         )
         # The barrier problem solved to 10 mu: lower mu, start a new filter.
         kkt_own = self.kkt(
-            problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, 0.0, goal=hard, row_scale=state.row_scale
-        )
+            problem, S_n, U_n, sig_n, z_n, lam_n, nu_n, 0.0, goal=hard, row_scale=state.row_scale,
+            scaling=scaling,
+        )  # fmt: skip
         comp_mu = _max_abs(jnp.where(live, sig_n * z_n - mu, 0.0))
         kkt_mu = eqx.tree_at(lambda t: t.complementarity, kkt_own, comp_mu)
-        h_n = self.goal_residual(problem, S_n)
+        h_n = self._scaled_goal(problem, S_n, scaling)
         goal_miss = _max_abs(h_n)
         error = jnp.maximum(kkt_own.error(), goal_miss)
+        level = error <= self.acceptable_tol  # (the goal residual included, hard or elastic)
         mu_min = self.tol / 10.0
         update = good & (kkt_mu.error() <= 10.0 * mu) & (mu > mu_min)
         mu_n = jnp.where(
@@ -626,9 +845,10 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         # with the hard goal (its linearisation is not reachable from here), back to the
         # elastic goal, which switches again only 100 times closer.
         switch = good & ~hard & (goal_miss <= state.switch_at)
-        revert = ~good & hard & (self.goal == "elastic")
+        # (Not at the acceptable level: there a rejected step is rounding's, not the goal's.)
+        revert = ~good & hard & (self.goal == "elastic") & ~level
         hard_n = (hard | switch) & ~revert
-        h_now = self.goal_residual(problem, S)
+        h_now = self._scaled_goal(problem, S, scaling)
         theta_n = jnp.where(switch, theta_n + jnp.sum(jnp.abs(h_n)), theta_n)
         theta_n = jnp.where(revert, theta_n - jnp.sum(jnp.abs(h_now)), theta_n)
         switch_at = jnp.where(revert, 1e-2 * state.switch_at, state.switch_at)
@@ -642,11 +862,12 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
         converged = good & (error <= self.tol)
         # IPOPT's acceptable level: the KKT error below acceptable_tol (and the goal met) for
         # acceptable_iter iterations in a row, or at the last iteration of the budget.
-        acceptable = good & (error <= self.acceptable_tol) & (hard | (goal_miss <= self.tol))
-        count = jnp.where(acceptable, state.acceptable_count + 1, 0)
+        # A solve that stalls (the damping past max_damping) at a point of the acceptable
+        # level has converged to it too: no step can improve on the rounding there.
+        count = jnp.where(good & level, state.acceptable_count + 1, 0)
         last = k + 1 >= self.max_steps
-        acceptable = (count >= self.acceptable_iter) | (last & acceptable)
         stuck = damping > self.max_damping * state.scale
+        acceptable = (count >= self.acceptable_iter) | ((last | stuck) & level)
         # Infeasible: stuck while violating the constraints, or the elastic problem solved
         # with the goal missed (its multipliers reached the penalty; a goal the penalty can
         # reach has h -> 0 with mu). Solved means: the barrier problem solved to 10 mu on
@@ -696,6 +917,7 @@ class InteriorPoint(AbstractIterativeSolver[_IPState]):
             # LP's; the next one is the majoriser's (back to the penalty's after a long step).
             majorise=jnp.where(good, alpha_p < self.short_step, state.majorise),
             row_scale=state.row_scale,
+            scaling=scaling,
             switch_at=switch_at,
             penalty_H=state.penalty_H,
             penalty_O=state.penalty_O,
