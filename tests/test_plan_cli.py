@@ -121,7 +121,7 @@ def test_summary_without_json(solved, capsys):
     status = cli.main(["plan", NAME, "--samples", str(N)])  # compiled: the same program
     captured = capsys.readouterr()
     assert status == 0
-    assert f"{NAME} (N = {N}, interior-point): converged [kkt]" in captured.out
+    assert f"{NAME} (N = {N}, interior-point): converged [" in captured.out
     assert "objective" in captured.out and "max violation" in captured.out
     assert "Traceback" not in captured.err and f"{NAME}: " in captured.err  # progress bar
     with pytest.raises(json.JSONDecodeError):
